@@ -1,0 +1,15 @@
+"""cranebench: sensitivity and robustness benchmarks for learned forestry-crane controllers."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+import gymnasium as gym
+
+try:
+    __version__ = version("cranebench")
+except PackageNotFoundError:  # running from a source tree without installation
+    __version__ = "0.0.0"
+
+ENV_ID = "cranebench/CraneGrasp-v0"
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="cranebench.env:CraneGraspEnv")

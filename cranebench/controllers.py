@@ -1,0 +1,163 @@
+"""Classical controllers that act from the same observations as a learned policy.
+
+`ScriptedController` is the classical reference: inverse kinematics of the boom tip in stages
+(over the log, align the rotator, descend, close, lift), tracked by a speed-limited proportional
+law in actuator space. It reads only the newest observation frame, so observation perturbations
+reach it exactly as they reach a policy.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from cranebench.env import (ACTION_REPEAT, FRAME_SIZE, OBS_ACT_POS, OBS_LOG_POS, OBS_LOG_QUAT,
+                            RATE_LIMIT_FRACTION, TIME_STEP_S)
+from cranebench.model import ACTUATORS, CraneKinematics, load_model
+
+# Stage machine parameters (estimates, tuned on the nominal task).
+SAFE_TIP_Z_M = 4.85  # boom-tip height that clears the bunk stakes with the grapple hanging
+HOVER_M = 0.55  # grasp centre above the log while aligning
+NEAR_XY_M = 1.2  # leave the safe height once this close to the log horizontally
+GRASP_DROP_M = 0.04  # grasp centre below the log centre at the bottom of the descent
+LIFT_M = 0.8
+SETTLE_S = 0.6  # wait at the hover point for the grapple swing to calm
+CLOSE_S = 1.6
+POS_TOL = np.array([0.03, 0.015, 0.015, 0.03, 0.05, 0.02])  # actuator tracking tolerance
+Q4_PREFERENCE_M = (0.6, 0.9, 0.3, 1.15, 0.0)  # telescope extensions tried in order
+OPEN_Q6_M = 0.2
+CLEAR_Q1_RAD = 0.5  # slewing angle beyond which the open claws clear the bunk
+# Fraction of the rate-limited deceleration the tracking law plans with.
+DECEL_MARGIN = 0.5
+
+TRANSIT, HOVER, DESCEND, CLOSE, LIFT = range(5)
+
+
+def _half_turn(a: float) -> float:
+    """Wrap an angle to [-pi/2, pi/2): the grapple and the log are symmetric under a half turn."""
+    return (a + np.pi / 2) % np.pi - np.pi / 2
+
+
+class ScriptedController:
+    """Staged inverse-kinematics controller for one environment.
+
+    `predict(obs)` returns a normalized action in [-1, 1]^6, like an SB3 policy's `predict`.
+    Call `reset()` at the start of each episode.
+    """
+
+    def __init__(self, model: mujoco.MjModel | None = None):
+        self.model = model if model is not None else load_model()
+        self.kin = CraneKinematics(self.model)
+        ids = [self.model.actuator(a).id for a in ACTUATORS]
+        self.speed_limit = self.model.actuator_ctrlrange[ids, 1].copy()
+        self.joint_range = np.array([self.model.joint(a).range for a in ACTUATORS])
+        dt = TIME_STEP_S
+        accel = self.speed_limit * RATE_LIMIT_FRACTION / dt
+        self._decel = accel * DECEL_MARGIN
+        self._gain = 2.5  # 1/s, proportional tracking gain near the goal
+        self._decision_s = TIME_STEP_S * ACTION_REPEAT
+        self.reset()
+
+    def reset(self) -> None:
+        self.stage = TRANSIT
+        self._stage_time = 0.0
+        self._q4 = None
+        self._lift_q = None
+
+    def _goal(self, tip: np.ndarray, q: np.ndarray, log_yaw: float, q6: float) -> np.ndarray | None:
+        candidates = (self._q4,) + Q4_PREFERENCE_M if self._q4 is not None else Q4_PREFERENCE_M
+        for q4 in candidates:
+            q123 = self.kin.boom_tip_ik(tip, q4)
+            if q123 is None:
+                continue
+            goal = np.array([*q123, q4, 0.0, q6])
+            if np.all(goal[1:3] >= self.joint_range[1:3, 0] + 0.01) and np.all(goal[1:3] <= self.joint_range[1:3, 1] - 0.01):
+                self._q4 = q4
+                break
+        else:
+            return None
+        # Grapple yaw = pillar yaw + q1 + q5; match the log's axis modulo a half turn.
+        want = _half_turn(log_yaw - self.kin.pillar_yaw - goal[0] - q[4]) + q[4]
+        lo, hi = self.joint_range[4]
+        if want > hi - 0.05:
+            want -= np.pi
+        elif want < lo + 0.05:
+            want += np.pi
+        goal[4] = want
+        return goal
+
+    def _track(self, q: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        err = goal - q
+        speed = np.minimum(self._gain * np.abs(err), np.sqrt(2 * self._decel * np.abs(err)))
+        return np.clip(np.sign(err) * speed / self.speed_limit, -1.0, 1.0)
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        frame = np.asarray(obs, dtype=np.float64).reshape(-1)[-FRAME_SIZE:]
+        log = frame[OBS_LOG_POS]
+        quat = frame[OBS_LOG_QUAT]
+        log_yaw = float(np.arctan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]),
+                                   1 - 2 * (quat[2] ** 2 + quat[3] ** 2)))
+        q = frame[OBS_ACT_POS]
+        hang = self.kin.hang_m
+        self._stage_time += self._decision_s
+
+        if self.stage == LIFT:
+            goal = self._lift_q
+        else:
+            if self.stage == TRANSIT:
+                tip = np.array([log[0], log[1], max(SAFE_TIP_Z_M, log[2] + hang + HOVER_M)])
+            elif self.stage in (HOVER,):
+                tip = np.array([log[0], log[1], log[2] + hang + HOVER_M])
+            else:
+                tip = np.array([log[0], log[1], log[2] + hang - GRASP_DROP_M])
+            # Keep the claws in until the grapple is clear of the bunk stakes.
+            clear = abs(q[0]) > CLEAR_Q1_RAD
+            q6 = 0.0 if self.stage == CLOSE or not clear else OPEN_Q6_M
+            goal = self._goal(tip, q, log_yaw, q6)
+            if goal is None:  # out of reach: hold still rather than chase an impossible pose
+                return np.zeros(len(ACTUATORS), dtype=np.float32)
+            if self.stage == CLOSE:
+                goal[:5] = self._close_q[:5]
+        reached = np.all(np.abs(goal - q)[:5] <= POS_TOL[:5])
+
+        if self.stage == TRANSIT:
+            rel = log[:2] - self.kin.pillar_pos[:2]
+            q1_err = abs(goal[0] - q[0])
+            if q1_err * np.hypot(*rel) < NEAR_XY_M and abs(goal[3] - q[3]) < 0.3:
+                self._advance(HOVER)
+        elif self.stage == HOVER:
+            if reached and q[5] > OPEN_Q6_M - 0.03:
+                if self._stage_time >= SETTLE_S:
+                    self._advance(DESCEND)
+            else:
+                self._stage_time = 0.0
+        elif self.stage == DESCEND:
+            if reached:
+                self._close_q = goal.copy()
+                self._advance(CLOSE)
+        elif self.stage == CLOSE:
+            if q[5] <= 0.01 or self._stage_time >= CLOSE_S:
+                tip = np.array([log[0], log[1], log[2] + hang + LIFT_M])
+                lift = self._goal(tip, q, log_yaw, 0.0)
+                self._lift_q = lift if lift is not None else q.copy()
+                self._lift_q[4] = q[4]
+                self._lift_q[5] = 0.0
+                self._advance(LIFT)
+        return self._track(q, goal).astype(np.float32)
+
+    def _advance(self, stage: int) -> None:
+        self.stage = stage
+        self._stage_time = 0.0
+
+
+class RandomController:
+    """Uniform random actions from a seeded generator: the floor of every table."""
+
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        pass
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, len(ACTUATORS)).astype(np.float32)

@@ -1,0 +1,62 @@
+"""The curriculum of the grasping task (paper, sec. III-D) as plain data.
+
+An artificial plane carries the log. Lessons 0-3 keep it just beneath the grapple's start pose
+and grow the log area from a patch under the grapple to the full area beside the vehicle; each
+later lesson lowers the plane by 0.1 m until it merges with the ground, which is the full task.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+# Log area of the full task, vehicle frame: beside the right-hand side of the vehicle, within reach.
+TASK_AREA_M = (-2.5, 0.5, -5.2, -3.4)  # x_lo, x_hi, y_lo, y_hi (estimate; paper Fig. 1)
+TASK_YAW_RAD = (-math.pi / 3, math.pi / 3)  # log yaw about the vehicle x axis (estimate)
+EXPANDING_LESSONS = 4  # lessons 0-3 (paper, sec. III-D)
+PLANE_STEP_M = 0.1  # plane drop between later lessons (paper, sec. III-D)
+START_PATCH_M = 0.1  # half-size of the lesson-0 patch under the grapple (estimate)
+START_YAW_RAD = math.radians(5.0)  # half-range of the lesson-0 yaw about the grapple's (estimate)
+
+
+@dataclass(frozen=True)
+class Lesson:
+    index: int
+    plane_height_m: float  # top of the artificial plane; 0 means the log lies on the ground
+    area_m: tuple[float, float, float, float]  # x_lo, x_hi, y_lo, y_hi of the log's centre
+    yaw_rad: tuple[float, float]
+    plane_claw_collision: bool
+
+    @property
+    def on_ground(self) -> bool:
+        return self.plane_height_m <= 0.0
+
+
+def _lerp(a: float, b: float, s: float) -> float:
+    return a + (b - a) * s
+
+
+def build_lessons(start_xy: tuple[float, float], start_yaw: float,
+                  start_plane_m: float) -> tuple[Lesson, ...]:
+    """All lessons for a grapple starting above `start_xy` with yaw `start_yaw`.
+
+    `start_plane_m` is the plane height just beneath the start grapple. The last lesson is the
+    full task: plane at ground level, full log area.
+    """
+    lessons = []
+    x0, y0 = start_xy
+    for k in range(EXPANDING_LESSONS):
+        s = k / (EXPANDING_LESSONS - 1)
+        area = (
+            _lerp(x0 - START_PATCH_M, TASK_AREA_M[0], s), _lerp(x0 + START_PATCH_M, TASK_AREA_M[1], s),
+            _lerp(y0 - START_PATCH_M, TASK_AREA_M[2], s), _lerp(y0 + START_PATCH_M, TASK_AREA_M[3], s),
+        )
+        yaw = (_lerp(start_yaw - START_YAW_RAD, TASK_YAW_RAD[0], s),
+               _lerp(start_yaw + START_YAW_RAD, TASK_YAW_RAD[1], s))
+        lessons.append(Lesson(k, start_plane_m, area, yaw, plane_claw_collision=False))
+    drops = math.ceil(start_plane_m / PLANE_STEP_M - 1e-9)
+    for j in range(1, drops + 1):
+        height = max(start_plane_m - j * PLANE_STEP_M, 0.0)
+        lessons.append(Lesson(len(lessons), round(height, 6), TASK_AREA_M, TASK_YAW_RAD,
+                              plane_claw_collision=True))
+    return tuple(lessons)

@@ -1,0 +1,449 @@
+"""The single-log grasping task on the forwarder crane, as a Gymnasium environment."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from cranebench.curriculum import Lesson, build_lessons
+from cranebench.model import (ACTUATORS, CRANE_ROOT, LOG_BODY, SCENE_XML, VEHICLE_BODY,
+                              CraneKinematics, subtree_bodies)
+
+TIME_STEP_S = 0.02  # control time step (paper, sec. III-C)
+ACTION_REPEAT = 2  # the agent acts every other time step (paper, sec. III-C)
+MAX_TIME_STEPS = 2000  # episode length (paper, sec. III-C)
+RATE_LIMIT_FRACTION = 1 / 30  # max change of a target speed per time step (paper, sec. III-C)
+LOG_RADIUS_M = 0.08  # paper, sec. III-B
+LOG_MASS_KG = 50.0  # paper, sec. III-B
+# Home pose: the boom tip above the middle of the load bunk (paper, sec. III-B; geometry estimate).
+HOME_TIP_M = np.array([-2.7, 0.0, 4.7])
+HOME_Q4_M = 0.1
+HOME_Q6_M = 0.04
+# Half-widths of the uniform start perturbation of each actuator, q1..q6 (estimate).
+START_JITTER = np.array([0.05, 0.02, 0.02, 0.05, 0.1, 0.02])
+# Success predicate (see `CraneGraspEnv.is_success`).
+CLOSED_Q6_M = 0.025  # grapple cylinder at or below this counts as closed
+LIFT_MARGIN_M = 0.10  # log centre at least this far above its resting height
+ENCLOSE_HALF_WIDTH_M = 0.25  # |y| of the log axis in the grapple frame
+ENCLOSE_Z_M = (-0.80, -0.20)  # z range of the log axis in the grapple frame
+ENCLOSE_MIN_COS = 0.5  # log axis within 60 deg of the claws' closing plane normal
+# Terminations.
+LIMIT_TOL = 0.005  # rad or m from a range limit counts as at the limit
+FORCE_SATURATION = 0.99  # fraction of the force limit that counts as maximum force
+# Shaping (paper, sec. III-D; scales are estimates).
+SHAPING_LENGTH_M = 0.5
+ORIENT_TOL_RAD = np.radians(30.0)
+
+TERMINATIONS = ("success", "timeout", "bunk_collision", "limit_force", "unstable")
+
+# Layout of one observation frame.
+FRAME_SIZE = 25
+OBS_LOG_POS = slice(0, 3)
+OBS_LOG_QUAT = slice(3, 7)
+OBS_ACT_POS = slice(7, 13)
+OBS_ACT_VEL = slice(13, 19)
+OBS_ACT_FORCE = slice(19, 25)
+
+
+class CraneGraspEnv(gym.Env):
+    """Grasp a single log with the forwarder crane by actuator-space velocity control.
+
+    After Andersson et al., "Reinforcement Learning Control of a Forestry Crane Manipulator"
+    (IROS 2021), sec. III.
+
+    ## Action space
+    `Box(-1, 1, (6,))`: the target speed of motors q1..q6 as a fraction of each motor's speed
+    limit. The target actually sent to a motor changes by at most 1/30 of its speed limit per 20 ms
+    time step. The agent acts every other time step (40 ms).
+
+    ## Observation space
+    `Box(-inf, inf, (n_stack * 25,))`: the last `n_stack` frames, oldest first. A frame is
+    | 0-2   | log centre position in the vehicle frame (m) |
+    | 3-6   | log orientation quaternion in the vehicle frame (w >= 0) |
+    | 7-12  | actuator positions q1..q6 (rad or m) |
+    | 13-18 | actuator speeds (rad/s or m/s) |
+    | 19-24 | actuator force or torque, as a fraction of its limit |
+
+    ## Rewards
+    - success: `success_reward`, divided by `1 + E / energy_scale_J` when `energy=True`, where E
+      is the q1-q4 work up to grasp initiation; the episode then terminates;
+    - shaping, every agent step: `shaping_weight * p * (1 + s) / 2` with proximity
+      `p = exp(-d / 0.5 m)`, d the boom tip's distance from the point above the log where a
+      centred grasp puts it, and `s = 1 - |q4 speed| / q4 limit`; zero while q4 is at a range limit
+      or the grapple's yaw is more than 30 deg from the log's;
+    - failure terminations (bunk collision, maximum force at a q1-q3 range limit, instability)
+      give the negative of the episode's return so far: the episode's return is zero.
+
+    ## Energy
+    The positive mechanical power `f * v` of each actuator is integrated over every physics
+    substep (no recuperation). `info["energy_J"]` holds each actuator's work up to grasp
+    initiation, the first instant both claws touch the log; `info["energy_total_J"]` the work over
+    the whole episode.
+
+    ## Arguments
+    | lesson | None: the full task; k: curriculum lesson k (see `cranebench.curriculum`) |
+    | log_length_m | 3.0 (the paper trains on 1.5) |
+    | energy | scale the success reward inversely with q1-q4 energy |
+    | energy_scale_J | energy at which the success reward is halved |
+    | success_reward, shaping_weight | reward scales |
+    | n_stack | number of stacked frames in an observation |
+    | render_mode | None or "rgb_array" |
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(1 / (TIME_STEP_S * ACTION_REPEAT))}
+
+    def __init__(
+        self,
+        lesson: int | None = None,
+        log_length_m: float = 3.0,
+        energy: bool = False,
+        energy_scale_J: float = 50_000.0,
+        success_reward: float = 100.0,
+        shaping_weight: float = 0.01,
+        n_stack: int = 8,
+        render_mode: str | None = None,
+        width: int = 640,
+        height: int = 480,
+        xml_path: str | Path = SCENE_XML,
+    ):
+        if log_length_m <= 2 * LOG_RADIUS_M:
+            raise ValueError(f"log_length_m must exceed the log diameter {2 * LOG_RADIUS_M} m, got {log_length_m}")
+        if n_stack < 1:
+            raise ValueError(f"n_stack must be at least 1, got {n_stack}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        spec = mujoco.MjSpec.from_file(str(xml_path))
+        spec.geom("log").size[1] = log_length_m / 2
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.log_length_m = float(log_length_m)
+        self.energy = bool(energy)
+        self.energy_scale_J = float(energy_scale_J)
+        self.success_reward = float(success_reward)
+        self.shaping_weight = float(shaping_weight)
+        self.n_stack = int(n_stack)
+        self.render_mode = render_mode
+        self._width, self._height = width, height
+        self._renderer = None
+
+        m = self.model
+        self.substeps = int(round(TIME_STEP_S / m.opt.timestep))
+        self.kinematics = CraneKinematics(m)
+        self._act_ids = np.array([m.actuator(a).id for a in ACTUATORS])
+        self._joint_qpos = np.array([m.jnt_qposadr[m.actuator(a).trnid[0]] for a in ACTUATORS])
+        self.speed_limit = m.actuator_ctrlrange[self._act_ids, 1].copy()
+        self.force_limit = m.actuator_forcerange[self._act_ids, 1].copy()
+        self.joint_range = np.array([m.joint(a).range for a in ACTUATORS])
+        self._rate = self.speed_limit * RATE_LIMIT_FRACTION
+
+        self._log_body = m.body(LOG_BODY).id
+        self._log_qpos = m.joint("log").qposadr[0]
+        self._log_geom = m.geom("log").id
+        self._vehicle_body = m.body(VEHICLE_BODY).id
+        self._grapple_body = m.body("grapple").id
+        self._tip_site = m.site("boom_tip").id
+        self._plane_geom = m.geom("lesson_plane").id
+        self._plane_mocap = m.body_mocapid[m.body("lesson_plane").id]
+        self._plane_conaffinity = int(m.geom_conaffinity[self._plane_geom])
+        crane_bodies = subtree_bodies(m, CRANE_ROOT)
+        geom_body = m.geom_bodyid
+        self._is_crane = np.isin(geom_body, crane_bodies)
+        self._is_vehicle = geom_body == self._vehicle_body
+        self._is_claw_r = np.isin(geom_body, [m.body("claw_right").id])
+        self._is_claw_l = np.isin(geom_body, [m.body("claw_left").id])
+        self._is_support = np.zeros(m.ngeom, bool)
+        self._is_support[[m.geom("ground").id, self._plane_geom]] = True
+        self._claw_mask = 16  # collision bit of the claws (forwarder.xml)
+
+        self.home_q = self._home_pose()
+        self.lessons = self._build_lessons()
+        self.lesson = None
+        self.set_lesson(lesson)
+
+        frame = FRAME_SIZE
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.n_stack * frame,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (len(ACTUATORS),), np.float32)
+        self._stack = np.zeros((self.n_stack, frame), np.float32)
+        self._u = np.zeros(len(ACTUATORS))
+        self._work = np.zeros(len(ACTUATORS))
+        self._work_grasp = None
+        self._power = np.zeros(len(ACTUATORS))
+        self._time_steps = 0
+        self._return = 0.0
+        self._support_z = 0.0
+
+    # -- setup ---------------------------------------------------------------------------------
+    def _home_pose(self) -> np.ndarray:
+        q123 = self.kinematics.boom_tip_ik(HOME_TIP_M, HOME_Q4_M)
+        if q123 is None:
+            raise RuntimeError("home boom-tip position is out of the crane's reach")
+        return np.array([*q123, HOME_Q4_M, 0.0, HOME_Q6_M])
+
+    def _build_lessons(self) -> tuple[Lesson, ...]:
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        q = self.home_q.copy()
+        q[5] = 0.0
+        self.kinematics.set_pose(d, q)
+        mujoco.mj_kinematics(m, d)
+        claw = self._is_claw_r | self._is_claw_l
+        lowest = np.inf
+        for g in np.flatnonzero(claw):
+            axis = d.geom_xmat[g].reshape(3, 3)[:, 2]
+            half = m.geom_size[g, 1] if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.0
+            lowest = min(lowest, d.geom_xpos[g, 2] - abs(axis[2]) * half - m.geom_size[g, 0])
+        start_plane = round(lowest - 2 * LOG_RADIUS_M - 0.05, 2)
+        centre = d.site("grapple_center").xpos
+        g_yaw = float(np.arctan2(d.xmat[self._grapple_body][3], d.xmat[self._grapple_body][0]))
+        g_yaw = (g_yaw + np.pi / 2) % np.pi - np.pi / 2
+        return build_lessons((float(centre[0]), float(centre[1])), g_yaw, start_plane)
+
+    def set_lesson(self, lesson: int | None) -> None:
+        """Select curriculum lesson `lesson` (None: the full task) for the following episodes."""
+        if lesson is not None:
+            if isinstance(lesson, bool) or not isinstance(lesson, (int, np.integer)) or not 0 <= lesson < len(self.lessons):
+                raise ValueError(f"lesson must be None or an integer in 0..{len(self.lessons) - 1}, got {lesson!r}")
+            lesson = int(lesson)
+        self.lesson = lesson
+
+    @property
+    def current_lesson(self) -> Lesson:
+        return self.lessons[-1 if self.lesson is None else self.lesson]
+
+    # -- gymnasium API -------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        m, d = self.model, self.data
+        rng = self.np_random
+        lesson = self.current_lesson
+        mujoco.mj_resetData(m, d)
+
+        q = self.home_q + rng.uniform(-1.0, 1.0, len(ACTUATORS)) * START_JITTER
+        q = np.clip(q, self.joint_range[:, 0], self.joint_range[:, 1])
+        self.kinematics.set_pose(d, q)
+
+        if lesson.on_ground:
+            self._support_z = 0.0
+            d.mocap_pos[self._plane_mocap] = (0.0, 0.0, -1.0)
+            m.geom_conaffinity[self._plane_geom] = self._plane_conaffinity
+        else:
+            self._support_z = lesson.plane_height_m
+            d.mocap_pos[self._plane_mocap] = (0.0, 0.0, lesson.plane_height_m)
+            m.geom_conaffinity[self._plane_geom] = self._plane_conaffinity | (
+                self._claw_mask if lesson.plane_claw_collision else 0)
+        x_lo, x_hi, y_lo, y_hi = lesson.area_m
+        xy = rng.uniform((x_lo, y_lo), (x_hi, y_hi))
+        yaw = rng.uniform(*lesson.yaw_rad)
+        a = self._log_qpos
+        d.qpos[a:a + 3] = (xy[0], xy[1], self._support_z + LOG_RADIUS_M)
+        d.qpos[a + 3:a + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+        d.act[self._act_ids] = q
+        mujoco.mj_forward(m, d)
+
+        self._u[:] = 0.0
+        self._work[:] = 0.0
+        self._work_grasp = None
+        self._time_steps = 0
+        self._return = 0.0
+        self._reason = ""
+        frame = self._frame()
+        self._stack[:] = frame
+        return self._stack.reshape(-1).copy(), self._info(success=False)
+
+    def step(self, action):
+        m, d = self.model, self.data
+        target = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) * self.speed_limit
+        dt = m.opt.timestep
+        reason = ""
+        for _ in range(ACTION_REPEAT):
+            self._u += np.clip(target - self._u, -self._rate, self._rate)
+            d.ctrl[self._act_ids] = self._u
+            for _ in range(self.substeps):
+                mujoco.mj_step(m, d)
+                np.multiply(d.actuator_force, d.actuator_velocity, out=self._power)
+                np.maximum(self._power, 0.0, out=self._power)
+                self._work += self._power * dt
+            self._time_steps += 1
+            reason = self._check()
+            if reason:
+                break
+        if not reason and self._time_steps >= MAX_TIME_STEPS:
+            reason = "timeout"
+        success = reason == "success"
+
+        reward = 0.0
+        if success:
+            reward = self.success_reward
+            if self.energy:
+                reward /= 1.0 + self.energy_q1_q4_J / self.energy_scale_J
+        elif reason in ("bunk_collision", "limit_force", "unstable"):
+            reward = -self._return
+        else:
+            reward = self._shaping()
+        self._return += reward
+        self._reason = reason
+
+        if reason != "unstable":
+            self._stack[:-1] = self._stack[1:]
+            self._stack[-1] = self._frame()
+        obs = self._stack.reshape(-1).copy()
+        terminated = bool(reason) and reason != "timeout"
+        truncated = reason == "timeout"
+        return obs, float(reward), terminated, truncated, self._info(success)
+
+    # -- task logic ----------------------------------------------------------------------------
+    def _check(self) -> str:
+        """Termination reason after a time step, or '' to continue."""
+        m, d = self.model, self.data
+        if d.warning.number.any() or not np.isfinite(d.qacc).all():
+            return "unstable"
+        if d.ncon:
+            g = d.contact.geom[: d.ncon]
+            a, b = g[:, 0], g[:, 1]
+            if np.any((self._is_vehicle[a] & self._is_crane[b]) | (self._is_crane[a] & self._is_vehicle[b])):
+                return "bunk_collision"
+            if self._work_grasp is None:
+                log_a, log_b = a == self._log_geom, b == self._log_geom
+                other = np.where(log_a, b, a)[log_a | log_b]
+                if self._is_claw_r[other].any() and self._is_claw_l[other].any():
+                    self._work_grasp = self._work.copy()
+        q = d.qpos[self._joint_qpos[:3]]
+        force = d.actuator_force[self._act_ids[:3]]
+        lo, hi = self.joint_range[:3, 0], self.joint_range[:3, 1]
+        at_limit = (q <= lo + LIMIT_TOL) | (q >= hi - LIMIT_TOL)
+        if np.any(at_limit & (np.abs(force) >= FORCE_SATURATION * self.force_limit[:3])):
+            return "limit_force"
+        if self.is_success():
+            return "success"
+        return ""
+
+    def is_success(self) -> bool:
+        """The log is lifted off its support and enclosed by both claws in a closed position.
+
+        Precisely, all of:
+        1. closed: the grapple cylinder q6 is at most `CLOSED_Q6_M` (0.025 m, claws within
+           0.15 rad of shut, tip gap smaller than the log diameter);
+        2. lifted: the log's centre is at least `LIFT_MARGIN_M` (0.10 m) above its resting
+           height on the current support (ground or lesson plane) and the log touches neither;
+        3. enclosed: the log's axis crosses the claws' closing plane (the grapple's y-z plane)
+           within the log's length, at an angle of at most 60 deg from its normal, and inside
+           the claws' closed envelope: |y| <= 0.25 m and -0.80 m <= z <= -0.20 m in the grapple
+           frame.
+        """
+        m, d = self.model, self.data
+        if d.qpos[self._joint_qpos[5]] > CLOSED_Q6_M:
+            return False
+        log_pos = d.xpos[self._log_body]
+        if log_pos[2] < self._support_z + LOG_RADIUS_M + LIFT_MARGIN_M:
+            return False
+        if d.ncon:
+            g = d.contact.geom[: d.ncon]
+            touching = ((g[:, 0] == self._log_geom) & self._is_support[g[:, 1]]) | (
+                (g[:, 1] == self._log_geom) & self._is_support[g[:, 0]])
+            if touching.any():
+                return False
+        rot = d.xmat[self._grapple_body].reshape(3, 3)
+        origin = d.xpos[self._grapple_body]
+        axis = d.xmat[self._log_body].reshape(3, 3)[:, 0]
+        cos = float(axis @ rot[:, 0])
+        if abs(cos) < ENCLOSE_MIN_COS:
+            return False
+        t = float((origin - log_pos) @ rot[:, 0]) / cos
+        if abs(t) > self.log_length_m / 2:
+            return False
+        p = rot.T @ (log_pos + t * axis - origin)
+        return abs(p[1]) <= ENCLOSE_HALF_WIDTH_M and ENCLOSE_Z_M[0] <= p[2] <= ENCLOSE_Z_M[1]
+
+    def _shaping(self) -> float:
+        d = self.data
+        q4 = d.qpos[self._joint_qpos[3]]
+        lo, hi = self.joint_range[3]
+        if q4 <= lo + LIMIT_TOL or q4 >= hi - LIMIT_TOL:
+            return 0.0
+        if self._yaw_error() > ORIENT_TOL_RAD:
+            return 0.0
+        goal = d.xpos[self._log_body] + (0.0, 0.0, self.kinematics.hang_m)
+        dist = float(np.linalg.norm(d.site_xpos[self._tip_site] - goal))
+        prox = np.exp(-dist / SHAPING_LENGTH_M)
+        slow = 1.0 - min(abs(d.qvel[self.model.jnt_dofadr[self.model.actuator(3).trnid[0]]]) / self.speed_limit[3], 1.0)
+        return self.shaping_weight * prox * (1.0 + slow) / 2.0
+
+    def _yaw_error(self) -> float:
+        """Angle (rad, 0..pi/2) between the grapple's x axis and the log's axis in the horizontal plane."""
+        d = self.data
+        gx = d.xmat[self._grapple_body].reshape(3, 3)[:2, 0]
+        lx = d.xmat[self._log_body].reshape(3, 3)[:2, 0]
+        ang = abs(np.arctan2(gx[0] * lx[1] - gx[1] * lx[0], gx @ lx))
+        return float(min(ang, np.pi - ang))
+
+    # -- observation and info ------------------------------------------------------------------
+    def _frame(self) -> np.ndarray:
+        d = self.data
+        vpos = d.xpos[self._vehicle_body]
+        vrot = d.xmat[self._vehicle_body].reshape(3, 3)
+        log_pos = vrot.T @ (d.xpos[self._log_body] - vpos)
+        vq = d.xquat[self._vehicle_body]
+        quat = np.empty(4)
+        mujoco.mju_mulQuat(quat, np.array([vq[0], -vq[1], -vq[2], -vq[3]]), d.xquat[self._log_body])
+        if quat[0] < 0:
+            quat = -quat
+        ids = self._act_ids
+        return np.concatenate([
+            log_pos, quat, d.actuator_length[ids], d.actuator_velocity[ids],
+            d.actuator_force[ids] / self.force_limit,
+        ]).astype(np.float32)
+
+    @property
+    def energy_J(self) -> np.ndarray:
+        """Work of each actuator q1..q6 up to grasp initiation (or so far, before it)."""
+        return (self._work if self._work_grasp is None else self._work_grasp).copy()
+
+    @property
+    def energy_q1_q4_J(self) -> float:
+        return float(self.energy_J[:4].sum())
+
+    @property
+    def cycle_time_s(self) -> float:
+        return self._time_steps * TIME_STEP_S
+
+    def _info(self, success: bool) -> dict[str, Any]:
+        d = self.data
+        vel = np.empty(6)
+        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tip_site, vel, 0)
+        energy = self.energy_J
+        return {
+            "success": success,
+            "termination": self._reason,
+            "cycle_time_s": self.cycle_time_s,
+            "energy_J": energy,
+            "energy_q1_q4_J": float(energy[:4].sum()),
+            "energy_total_J": self._work.copy(),
+            "grasp_initiated": self._work_grasp is not None,
+            "boom_tip_pos_m": d.site_xpos[self._tip_site].copy(),
+            "boom_tip_vel_m_s": vel[3:].copy(),
+            "lesson": self.lesson,
+            "plane_height_m": self.current_lesson.plane_height_m,
+        }
+
+    # -- rendering -----------------------------------------------------------------------------
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self._height, self._width)
+            self._camera = mujoco.MjvCamera()
+            self._camera.lookat[:] = (-1.2, -2.2, 1.4)
+            self._camera.distance = 11.0
+            self._camera.azimuth = -125.0
+            self._camera.elevation = -22.0
+        self._renderer.update_scene(self.data, self._camera)
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
