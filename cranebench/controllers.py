@@ -19,10 +19,13 @@ from cranebench.model import ACTUATORS, CraneKinematics, load_model
 SAFE_TIP_Z_M = 4.85  # boom-tip height that clears the bunk stakes with the grapple hanging
 HOVER_M = 0.55  # grasp centre above the log while aligning
 NEAR_XY_M = 1.2  # leave the safe height once this close to the log horizontally
-GRASP_DROP_M = 0.04  # grasp centre below the log centre at the bottom of the descent
+GRASP_RISE_M = 0.05  # grasp centre above the log centre at the bottom of the descent
+CLOSE_RISE_M = 0.15  # the grapple rises this much while closing, so the claws do not dig in
 LIFT_M = 0.8
 SETTLE_S = 0.6  # wait at the hover point for the grapple swing to calm
 CLOSE_S = 1.6
+RETRY_S = 1.2  # lifting this long without the log rising means a miss: open and try again
+RISEN_M = 0.05
 POS_TOL = np.array([0.03, 0.015, 0.015, 0.03, 0.05, 0.02])  # actuator tracking tolerance
 Q4_PREFERENCE_M = (0.6, 0.9, 0.3, 1.15, 0.0)  # telescope extensions tried in order
 OPEN_Q6_M = 0.2
@@ -108,8 +111,10 @@ class ScriptedController:
                 tip = np.array([log[0], log[1], max(SAFE_TIP_Z_M, log[2] + hang + HOVER_M)])
             elif self.stage in (HOVER,):
                 tip = np.array([log[0], log[1], log[2] + hang + HOVER_M])
-            else:
-                tip = np.array([log[0], log[1], log[2] + hang - GRASP_DROP_M])
+            elif self.stage == DESCEND:
+                tip = np.array([log[0], log[1], log[2] + hang + GRASP_RISE_M])
+            else:  # CLOSE: hold the descent point, rising slowly
+                tip = self._close_tip + (0.0, 0.0, CLOSE_RISE_M * min(self._stage_time / CLOSE_S, 1.0))
             # Keep the claws in until the grapple is clear of the bunk stakes.
             clear = abs(q[0]) > CLEAR_Q1_RAD
             q6 = 0.0 if self.stage == CLOSE or not clear else OPEN_Q6_M
@@ -117,10 +122,13 @@ class ScriptedController:
             if goal is None:  # out of reach: hold still rather than chase an impossible pose
                 return np.zeros(len(ACTUATORS), dtype=np.float32)
             if self.stage == CLOSE:
-                goal[:5] = self._close_q[:5]
+                goal[4] = self._close_q[4]
         reached = np.all(np.abs(goal - q)[:5] <= POS_TOL[:5])
 
-        if self.stage == TRANSIT:
+        if self.stage == LIFT:
+            if self._stage_time >= RETRY_S and log[2] < self._log_z0 + RISEN_M:
+                self._advance(HOVER)
+        elif self.stage == TRANSIT:
             rel = log[:2] - self.kin.pillar_pos[:2]
             q1_err = abs(goal[0] - q[0])
             if q1_err * np.hypot(*rel) < NEAR_XY_M and abs(goal[3] - q[3]) < 0.3:
@@ -134,6 +142,8 @@ class ScriptedController:
         elif self.stage == DESCEND:
             if reached:
                 self._close_q = goal.copy()
+                self._close_tip = tip.copy()
+                self._log_z0 = float(log[2])
                 self._advance(CLOSE)
         elif self.stage == CLOSE:
             if q[5] <= 0.01 or self._stage_time >= CLOSE_S:

@@ -26,7 +26,7 @@ HOME_Q6_M = 0.04
 # Half-widths of the uniform start perturbation of each actuator, q1..q6 (estimate).
 START_JITTER = np.array([0.05, 0.02, 0.02, 0.05, 0.1, 0.02])
 # Success predicate (see `CraneGraspEnv.is_success`).
-CLOSED_Q6_M = 0.025  # grapple cylinder at or below this counts as closed
+CLAW_TIP_RADIUS_M = 0.035  # radius of the claw tip capsules (forwarder.xml)
 LIFT_MARGIN_M = 0.10  # log centre at least this far above its resting height
 ENCLOSE_HALF_WIDTH_M = 0.25  # |y| of the log axis in the grapple frame
 ENCLOSE_Z_M = (-0.80, -0.20)  # z range of the log axis in the grapple frame
@@ -159,6 +159,7 @@ class CraneGraspEnv(gym.Env):
         self._is_support[[m.geom("ground").id, self._plane_geom]] = True
         self._claw_mask = 16  # collision bit of the claws (forwarder.xml)
 
+        self.closed_q6_m = self._closed_q6()
         self.home_q = self._home_pose()
         self.lessons = self._build_lessons()
         self.lesson = None
@@ -182,6 +183,25 @@ class CraneGraspEnv(gym.Env):
         if q123 is None:
             raise RuntimeError("home boom-tip position is out of the crane's reach")
         return np.array([*q123, HOME_Q4_M, 0.0, HOME_Q6_M])
+
+    def claw_tip_gap_m(self, q6: float) -> float:
+        """Clear gap between the two claws' tips, in their closing plane, at grapple opening q6."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        q = self.home_q.copy() if hasattr(self, "home_q") else np.zeros(len(ACTUATORS))
+        q[5] = q6
+        self.kinematics.set_pose(d, q)
+        mujoco.mj_kinematics(m, d)
+        rot = d.xmat[self._grapple_body].reshape(3, 3)
+        diff = rot.T @ (d.site("claw_right_tip").xpos - d.site("claw_left_tip").xpos)
+        return float(np.hypot(diff[1], diff[2]) - 2 * CLAW_TIP_RADIUS_M)
+
+    def _closed_q6(self) -> float:
+        """The grapple opening at which the claw tips' gap equals the log diameter."""
+        grid = np.linspace(0.0, self.joint_range[5, 1], 201)
+        gaps = np.array([self.claw_tip_gap_m(q6) for q6 in grid])
+        k = int(np.argmin(gaps))  # the tips cross when fully shut: use the opening branch
+        return float(np.interp(2 * LOG_RADIUS_M, gaps[k:], grid[k:]))
 
     def _build_lessons(self) -> tuple[Lesson, ...]:
         m, d = self.model, self.data
@@ -325,8 +345,8 @@ class CraneGraspEnv(gym.Env):
         """The log is lifted off its support and enclosed by both claws in a closed position.
 
         Precisely, all of:
-        1. closed: the grapple cylinder q6 is at most `CLOSED_Q6_M` (0.025 m, claws within
-           0.15 rad of shut, tip gap smaller than the log diameter);
+        1. closed: the grapple is closed so far that the clear gap between the claw tips is
+           smaller than the log's diameter (q6 at most `closed_q6_m`, about 0.04 m);
         2. lifted: the log's centre is at least `LIFT_MARGIN_M` (0.10 m) above its resting
            height on the current support (ground or lesson plane) and the log touches neither;
         3. enclosed: the log's axis crosses the claws' closing plane (the grapple's y-z plane)
@@ -335,7 +355,7 @@ class CraneGraspEnv(gym.Env):
            frame.
         """
         m, d = self.model, self.data
-        if d.qpos[self._joint_qpos[5]] > CLOSED_Q6_M:
+        if d.qpos[self._joint_qpos[5]] > self.closed_q6_m:
             return False
         log_pos = d.xpos[self._log_body]
         if log_pos[2] < self._support_z + LOG_RADIUS_M + LIFT_MARGIN_M:

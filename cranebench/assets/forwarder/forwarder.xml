@@ -139,6 +139,7 @@
                       <geom name="claw_right_b1" class="claw_col" type="capsule" fromto="-0.13 0 0 -0.13 0.28 -0.30" size="0.035" mass="9"/>
                       <geom name="claw_right_b2" class="claw_col" type="capsule" fromto="-0.13 0.28 -0.30 -0.13 0.14 -0.60" size="0.035" mass="9"/>
                       <geom name="claw_right_b3" class="claw_col" type="capsule" fromto="-0.13 0.14 -0.60 -0.13 -0.15 -0.68" size="0.035" mass="9"/>
+                      <site name="claw_right_tip" pos="0 -0.15 -0.68" size="0.02"/>
                       <geom name="claw_right_web" class="crane_vis" type="capsule" fromto="-0.13 0.2 -0.45 0.13 0.2 -0.45" size="0.03"/>
                     </body>
                     <body name="claw_left" pos="0 -0.1 -0.08">
@@ -149,6 +150,7 @@
                       <geom name="claw_left_b1" class="claw_col" type="capsule" fromto="-0.05 0 0 -0.05 -0.28 -0.30" size="0.035" mass="9"/>
                       <geom name="claw_left_b2" class="claw_col" type="capsule" fromto="-0.05 -0.28 -0.30 -0.05 -0.14 -0.60" size="0.035" mass="9"/>
                       <geom name="claw_left_b3" class="claw_col" type="capsule" fromto="-0.05 -0.14 -0.60 -0.05 0.15 -0.68" size="0.035" mass="9"/>
+                      <site name="claw_left_tip" pos="0 0.15 -0.68" size="0.02"/>
                       <geom name="claw_left_web" class="crane_vis" type="capsule" fromto="-0.05 -0.2 -0.45 0.05 -0.2 -0.45" size="0.03"/>
                     </body>
                   </body>
