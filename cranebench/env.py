@@ -35,7 +35,7 @@ ENCLOSE_MIN_COS = 0.5  # log axis within 60 deg of the claws' closing plane norm
 LIMIT_TOL = 0.005  # rad or m from a range limit counts as at the limit
 FORCE_SATURATION = 0.99  # fraction of the force limit that counts as maximum force
 # Shaping (paper, sec. III-D; scales are estimates).
-SHAPING_LENGTH_M = 0.5
+SHAPING_LENGTH_M = 1.0
 ORIENT_TOL_RAD = np.radians(30.0)
 
 TERMINATIONS = ("success", "timeout", "bunk_collision", "limit_force", "unstable")
@@ -72,7 +72,7 @@ class CraneGraspEnv(gym.Env):
     - success: `success_reward`, divided by `1 + E / energy_scale_J` when `energy=True`, where E
       is the q1-q4 work up to grasp initiation; the episode then terminates;
     - shaping, every agent step: `shaping_weight * p * (1 + s) / 2` with proximity
-      `p = exp(-d / 0.5 m)`, d the boom tip's distance from the point above the log where a
+      `p = exp(-d / 1 m)`, d the boom tip's distance from the point above the log where a
       centred grasp puts it, and `s = 1 - |q4 speed| / q4 limit`; zero while q4 is at a range limit
       or the grapple's yaw is more than 30 deg from the log's;
     - failure terminations (bunk collision, maximum force at a q1-q3 range limit, instability)
@@ -159,6 +159,7 @@ class CraneGraspEnv(gym.Env):
         self._is_support[[m.geom("ground").id, self._plane_geom]] = True
         self._claw_mask = 16  # collision bit of the claws (forwarder.xml)
 
+        self._obstacles = self._vehicle_footprints()
         self.closed_q6_m = self._closed_q6()
         self.home_q = self._home_pose()
         self.lessons = self._build_lessons()
@@ -183,6 +184,32 @@ class CraneGraspEnv(gym.Env):
         if q123 is None:
             raise RuntimeError("home boom-tip position is out of the crane's reach")
         return np.array([*q123, HOME_Q4_M, 0.0, HOME_Q6_M])
+
+    def _vehicle_footprints(self) -> np.ndarray:
+        """Rows (x_lo, x_hi, y_lo, y_hi, z_top) of every vehicle geom's world bounding box."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        mujoco.mj_kinematics(m, d)
+        rows = []
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        for g in np.flatnonzero(self._is_vehicle):
+            centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+            corners = d.geom_xpos[g] + (centre + signs * half) @ d.geom_xmat[g].reshape(3, 3).T
+            lo, hi = corners.min(axis=0), corners.max(axis=0)
+            rows.append((lo[0], hi[0], lo[1], hi[1], hi[2]))
+        return np.array(rows)
+
+    def _log_clear(self, xy: np.ndarray, yaw: float, support_z: float) -> bool:
+        """Whether a log placed at `xy`, `yaw` on a support at `support_z` is clear of the vehicle."""
+        tall = self._obstacles[self._obstacles[:, 4] > support_z - 0.01]
+        if not len(tall):
+            return True
+        t = np.linspace(-0.5, 0.5, 13)[:, None] * self.log_length_m
+        pts = xy + t * (np.cos(yaw), np.sin(yaw))
+        pad = LOG_RADIUS_M + 0.05
+        inside = ((pts[:, None, 0] > tall[None, :, 0] - pad) & (pts[:, None, 0] < tall[None, :, 1] + pad)
+                  & (pts[:, None, 1] > tall[None, :, 2] - pad) & (pts[:, None, 1] < tall[None, :, 3] + pad))
+        return not inside.any()
 
     def claw_tip_gap_m(self, q6: float) -> float:
         """Clear gap between the two claws' tips, in their closing plane, at grapple opening q6."""
@@ -256,8 +283,13 @@ class CraneGraspEnv(gym.Env):
             m.geom_conaffinity[self._plane_geom] = self._plane_conaffinity | (
                 self._claw_mask if lesson.plane_claw_collision else 0)
         x_lo, x_hi, y_lo, y_hi = lesson.area_m
-        xy = rng.uniform((x_lo, y_lo), (x_hi, y_hi))
-        yaw = rng.uniform(*lesson.yaw_rad)
+        for _ in range(1000):  # rejection sampling: the log never starts inside the vehicle
+            xy = rng.uniform((x_lo, y_lo), (x_hi, y_hi))
+            yaw = rng.uniform(*lesson.yaw_rad)
+            if self._log_clear(xy, yaw, self._support_z):
+                break
+        else:
+            raise RuntimeError(f"lesson {lesson.index}: no log placement clear of the vehicle")
         a = self._log_qpos
         d.qpos[a:a + 3] = (xy[0], xy[1], self._support_z + LOG_RADIUS_M)
         d.qpos[a + 3:a + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))

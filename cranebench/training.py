@@ -1,0 +1,293 @@
+"""PPO training with the paper's curriculum (sec. III-C, III-D), checkpoints and resumption."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cranebench import __version__
+
+POLICIES_DIR = Path("policies")
+MODEL_FILE = "model.zip"
+NORM_FILE = "vecnormalize.pkl"
+CONFIG_FILE = "config.json"
+LOG_FILE = "train_log.csv"
+META_FILE = "metadata.json"
+STATE_FILE = "checkpoint.json"
+LOG_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_return", "lesson",
+               "plane_height_m", "mean_energy_J")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every setting of a training run. Defaults are the paper's (sec. III-C) where it gives one."""
+
+    name: str = "A"
+    energy: bool = False
+    seed: int = 0
+    steps: int = 5_000_000
+    n_envs: int = 8
+    n_stack: int = 8
+    learning_rate: float = 1e-3  # decays linearly to 0
+    clip_range: float = 0.3
+    ent_coef: float = 0.01
+    gae_lambda: float = 0.95
+    gamma: float = 0.995
+    n_steps: int = 256  # per env and rollout (estimate)
+    batch_size: int = 512  # (estimate)
+    n_epochs: int = 5  # (estimate)
+    net_arch: tuple[int, ...] = (256, 256, 256)
+    log_length_m: float = 1.5  # the paper trains on 1.5 m logs
+    energy_scale_J: float = 10_000.0
+    advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
+    advance_window: int = 20
+    start_lesson: int = 0
+    checkpoint_every: int = 200_000
+    vec_env: str = "subproc"  # or "dummy"
+    device: str = "cpu"
+
+    def validate(self) -> None:
+        checks = [
+            (self.steps > 0, f"steps must be positive, got {self.steps}"),
+            (self.n_envs > 0, f"envs must be positive, got {self.n_envs}"),
+            (self.n_stack > 0, f"n_stack must be positive, got {self.n_stack}"),
+            (self.learning_rate > 0, f"learning_rate must be positive, got {self.learning_rate}"),
+            (0 < self.advance_success <= 1, f"advance_success must be in (0, 1], got {self.advance_success}"),
+            (self.advance_window > 0, f"advance_window must be positive, got {self.advance_window}"),
+            (self.vec_env in ("subproc", "dummy"), f"vec_env must be 'subproc' or 'dummy', got {self.vec_env!r}"),
+            (self.name and "/" not in self.name, f"name must be a plain folder name, got {self.name!r}"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    def env_kwargs(self) -> dict:
+        return {"log_length_m": self.log_length_m, "energy": self.energy,
+                "energy_scale_J": self.energy_scale_J, "n_stack": self.n_stack}
+
+
+def _make_env(kwargs: dict, lesson: int, seed: int):
+    def thunk():
+        from cranebench.env import CraneGraspEnv
+
+        env = CraneGraspEnv(lesson=lesson, **kwargs)
+        env.reset(seed=seed)
+        return env
+    return thunk
+
+
+def make_vec_env(config: TrainConfig, lesson: int):
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+    thunks = [_make_env(config.env_kwargs(), lesson, config.seed * 1000 + i) for i in range(config.n_envs)]
+    if config.vec_env == "subproc" and config.n_envs > 1:
+        venv = SubprocVecEnv(thunks, start_method="forkserver")
+    else:
+        venv = DummyVecEnv(thunks)
+    venv.seed(config.seed)
+    return VecMonitor(venv)
+
+
+def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
+    """An SB3 callback: the curriculum, the training log, periodic checkpoints and progress.
+
+    The lesson advances when success over the last `advance_window` episodes of the current
+    lesson reaches `advance_success` (paper, sec. III-D: 30% over 20 episodes).
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class _Curriculum(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.lesson = state["lesson"]
+            self.n_lessons = state["n_lessons"]
+            self.plane = state["plane_heights"]
+            self.window = deque(maxlen=config.advance_window)
+            self.recent = deque(maxlen=100)
+            self.returns = deque(maxlen=100)
+            self.energies = deque(maxlen=100)
+            self.episodes = state["episodes"]
+            self.wall0 = time.time() - state["wall_time_s"]
+            self.next_checkpoint = (state["steps"] // config.checkpoint_every + 1) * config.checkpoint_every
+            self.progress = None
+
+        def _on_training_start(self) -> None:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.progress = Progress(
+                TextColumn("[bold]{task.description}"), BarColumn(),
+                TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+                TextColumn("{task.fields[rate]:,.0f} steps/s"),
+                TextColumn("lesson {task.fields[lesson]}/{task.fields[last]}"),
+                TextColumn("success {task.fields[success]:.0%}"), TimeRemainingColumn(),
+                disable=not sys.stdout.isatty(),
+            )
+            self.progress.start()
+            self.task = self.progress.add_task(config.name, total=config.steps, completed=self.num_timesteps,
+                                               rate=0.0, lesson=self.lesson, last=self.n_lessons - 1, success=0.0)
+            self._t_rate = (time.time(), self.num_timesteps)
+
+        def _on_step(self) -> bool:
+            for done, info in zip(self.locals["dones"], self.locals["infos"]):
+                if not done:
+                    continue
+                self.episodes += 1
+                ok = bool(info.get("success", False))
+                self.recent.append(ok)
+                if "episode" in info:
+                    self.returns.append(info["episode"]["r"])
+                if ok:
+                    self.energies.append(info["energy_q1_q4_J"])
+                if info.get("lesson") == self.lesson:
+                    self.window.append(ok)
+            # Judged on consecutive blocks of episodes, so a lesson is not passed by a lucky streak.
+            if len(self.window) == self.window.maxlen:
+                passed = np.mean(self.window) >= config.advance_success
+                self.window.clear()
+                if passed and self.lesson < self.n_lessons - 1:
+                    self.lesson += 1
+                    self.training_env.env_method("set_lesson", self.lesson)
+            if self.num_timesteps >= self.next_checkpoint:
+                self.next_checkpoint += config.checkpoint_every
+                save_checkpoint(self.model, run_dir, self.state())
+            return True
+
+        def _on_rollout_end(self) -> None:
+            now = time.time()
+            t0, s0 = self._t_rate
+            rate = (self.num_timesteps - s0) / max(now - t0, 1e-9)
+            self._t_rate = (now, self.num_timesteps)
+            row = self.state()
+            with open(run_dir / LOG_FILE, "a", newline="") as f:
+                csv.writer(f).writerow([row["steps"], f"{row['wall_time_s']:.1f}", row["episodes"],
+                                        f"{row['success_rate']:.4f}", f"{row['mean_return']:.4f}",
+                                        row["lesson"], f"{self.plane[self.lesson]:.2f}",
+                                        f"{row['mean_energy_J']:.1f}"])
+            self.progress.update(self.task, completed=self.num_timesteps, rate=rate, lesson=self.lesson,
+                                 success=row["success_rate"])
+            if not sys.stdout.isatty():
+                print(f"steps {self.num_timesteps} rate {rate:.0f}/s lesson {self.lesson} "
+                      f"success {row['success_rate']:.2f} return {row['mean_return']:.2f}", flush=True)
+
+        def _on_training_end(self) -> None:
+            self.progress.stop()
+
+        def state(self) -> dict:
+            return {
+                "steps": int(self.num_timesteps), "episodes": self.episodes, "lesson": self.lesson,
+                "n_lessons": self.n_lessons, "plane_heights": self.plane,
+                "wall_time_s": time.time() - self.wall0,
+                "success_rate": float(np.mean(self.recent)) if self.recent else 0.0,
+                "mean_return": float(np.mean(self.returns)) if self.returns else 0.0,
+                "mean_energy_J": float(np.mean(self.energies)) if self.energies else 0.0,
+            }
+
+    return _Curriculum()
+
+
+def save_checkpoint(model, run_dir: Path, state: dict) -> None:
+    """Write model, normalization statistics and counters; each file atomically."""
+    tmp = run_dir / (MODEL_FILE + ".tmp.zip")
+    model.save(tmp)
+    os.replace(tmp, run_dir / MODEL_FILE)
+    venv = model.get_env()
+    tmp = run_dir / (NORM_FILE + ".tmp")
+    venv.save(tmp)
+    os.replace(tmp, run_dir / NORM_FILE)
+    _write_json(run_dir / STATE_FILE, state)
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float) + "\n")
+    os.replace(tmp, path)
+
+
+def linear_schedule(initial: float):
+    return lambda progress_remaining: progress_remaining * initial
+
+
+def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool = False,
+          command: str | None = None) -> Path:
+    """Train (or resume) a policy into `policies_dir / config.name` and return that folder."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from cranebench.env import CraneGraspEnv
+
+    config.validate()
+    run_dir = Path(policies_dir) / config.name
+    if resume:
+        if not (run_dir / STATE_FILE).exists():
+            raise FileNotFoundError(f"no checkpoint to resume in {run_dir}")
+        saved = TrainConfig(**{k: tuple(v) if k == "net_arch" else v
+                               for k, v in json.loads((run_dir / CONFIG_FILE).read_text())["config"].items()})
+        config = dataclasses.replace(saved, steps=max(config.steps, saved.steps)) if config.steps != saved.steps else saved
+        state = json.loads((run_dir / STATE_FILE).read_text())
+    else:
+        if (run_dir / MODEL_FILE).exists():
+            raise FileExistsError(f"{run_dir} already holds a policy; pass --resume or pick another --name")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe = CraneGraspEnv(**config.env_kwargs())
+        lessons = probe.lessons
+        state = {"steps": 0, "episodes": 0, "lesson": config.start_lesson, "n_lessons": len(lessons),
+                 "plane_heights": [l.plane_height_m for l in lessons], "wall_time_s": 0.0}
+        with open(run_dir / LOG_FILE, "w", newline="") as f:
+            csv.writer(f).writerow(LOG_COLUMNS)
+    _write_json(run_dir / CONFIG_FILE, {"config": dataclasses.asdict(config), "command": command,
+                                        "version": __version__})
+
+    torch.set_num_threads(1)
+    venv = make_vec_env(config, state["lesson"])
+    if resume:
+        venv = VecNormalize.load(str(run_dir / NORM_FILE), venv)
+        venv.training = True
+        model = PPO.load(run_dir / MODEL_FILE, env=venv, device=config.device)
+    else:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=config.gamma)
+        model = PPO(
+            "MlpPolicy", venv, learning_rate=linear_schedule(config.learning_rate),
+            n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
+            gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
+            ent_coef=config.ent_coef, seed=config.seed, device=config.device, verbose=0,
+            policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU},
+        )
+    callback = curriculum_callback(config, run_dir, state)
+    interrupted = False
+
+    def _stop(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _stop)
+    try:
+        remaining = config.steps - model.num_timesteps
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=False,
+                        progress_bar=False)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        final = callback.state() if callback.model is not None else state
+        save_checkpoint(model, run_dir, final)
+        _write_json(run_dir / META_FILE, {
+            "steps": final["steps"], "wall_time_s": final["wall_time_s"], "episodes": final["episodes"],
+            "final_lesson": final["lesson"], "n_lessons": final["n_lessons"],
+            "finished": not interrupted and final["steps"] >= config.steps,
+            "version": __version__, "energy": config.energy, "seed": config.seed,
+        })
+        venv.close()
+    if interrupted:
+        raise KeyboardInterrupt
+    return run_dir
