@@ -488,11 +488,13 @@ class CraneGraspEnv(gym.Env):
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self._height, self._width)
             self._camera = mujoco.MjvCamera()
-            self._camera.lookat[:] = (-1.2, -2.2, 1.4)
-            self._camera.distance = 11.0
-            self._camera.azimuth = -125.0
-            self._camera.elevation = -22.0
-        self._renderer.update_scene(self.data, self._camera)
+            self._camera.lookat[:] = (-0.5, -2.0, 1.6)
+            self._camera.distance = 13.0
+            self._camera.azimuth = 120.0
+            self._camera.elevation = -20.0
+            self._scene_option = mujoco.MjvOption()
+            self._scene_option.geomgroup[:4] = 1  # collision geometry is the visible body here
+        self._renderer.update_scene(self.data, self._camera, self._scene_option)
         return self._renderer.render()
 
     def close(self):

@@ -1,0 +1,247 @@
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+import cranebench
+from cranebench.env import (ACTION_REPEAT, FRAME_SIZE, MAX_TIME_STEPS, OBS_ACT_POS, OBS_LOG_POS,
+                            RATE_LIMIT_FRACTION, TIME_STEP_S, CraneGraspEnv)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return CraneGraspEnv()
+
+
+def test_registered_and_passes_checkers():
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = gym.make(cranebench.ENV_ID, log_length_m=1.5)
+    assert isinstance(env.unwrapped, CraneGraspEnv)
+    gym_check(env.unwrapped, skip_render_check=True)
+    sb3_check(CraneGraspEnv(), warn=False)
+
+
+def test_time_constants(env):
+    assert env.substeps * env.model.opt.timestep == pytest.approx(TIME_STEP_S)
+    assert ACTION_REPEAT == 2 and MAX_TIME_STEPS == 2000
+
+
+def test_same_seed_same_episode():
+    a, b = CraneGraspEnv(), CraneGraspEnv()
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    np.testing.assert_array_equal(oa, ob)
+    actions = np.random.default_rng(3).uniform(-1, 1, (60, 6))
+    for act in actions:
+        ra = a.step(act)
+        rb = b.step(act)
+        np.testing.assert_array_equal(ra[0], rb[0])
+        assert ra[1] == rb[1]
+        np.testing.assert_array_equal(ra[4]["energy_total_J"], rb[4]["energy_total_J"])
+    oc, _ = a.reset(seed=8)
+    assert not np.array_equal(oa, oc)
+
+
+def test_observation_layout(env):
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (8 * FRAME_SIZE,)
+    frame = obs[-FRAME_SIZE:]
+    np.testing.assert_allclose(frame[OBS_LOG_POS], env.data.body("log").xpos, atol=1e-6)
+    q = [env.data.joint(f"q{i}").qpos[0] for i in range(1, 7)]
+    np.testing.assert_allclose(frame[OBS_ACT_POS], q, atol=1e-6)
+    obs2, *_ = env.step(np.zeros(6))
+    # The stack shifts by one frame per agent step.
+    np.testing.assert_array_equal(obs2[:-FRAME_SIZE], obs[FRAME_SIZE:])
+
+
+def test_start_state(env):
+    for seed in range(5):
+        obs, info = env.reset(seed=seed)
+        q = obs[-FRAME_SIZE:][OBS_ACT_POS]
+        assert np.all(np.abs(q - env.home_q) <= np.array([0.05, 0.02, 0.02, 0.05, 0.1, 0.02]) + 1e-6)
+        lo, hi = env.lessons[-1].area_m[:2], env.lessons[-1].area_m[2:]
+        x, y, z = env.data.body("log").xpos
+        area = env.lessons[-1].area_m
+        assert area[0] <= x <= area[1] and area[2] <= y <= area[3]
+        assert z == pytest.approx(0.08, abs=0.01)
+    # The grapple starts above the load bunk.
+    tip = info["boom_tip_pos_m"]
+    assert -4.4 < tip[0] < -1.0 and abs(tip[1]) < 0.3
+
+
+def test_rate_limit(env):
+    env.reset(seed=0)
+    limit = env.speed_limit * RATE_LIMIT_FRACTION
+    env.step(np.ones(6))
+    # Two time steps per agent step, each moving the target by at most 1/30 of the speed limit.
+    np.testing.assert_allclose(env.data.ctrl, 2 * limit)
+    env.step(-np.ones(6))
+    np.testing.assert_allclose(env.data.ctrl, 0.0, atol=1e-12)
+
+
+def test_energy_matches_independent_integration():
+    """Env energy vs a twin simulation integrating f * dq (positive part) from positions."""
+    env, twin = CraneGraspEnv(), CraneGraspEnv()
+    env.reset(seed=4)
+    twin.reset(seed=4)
+    m, d = twin.model, twin.data
+    rng = np.random.default_rng(0)
+    work = np.zeros(6)
+    u = np.zeros(6)
+    joints = [m.joint(f"q{i}").qposadr[0] for i in range(1, 7)]
+    for k in range(40):
+        action = rng.uniform(-1, 1, 6)
+        _, _, term, trunc, info = env.step(action)
+        target = action * twin.speed_limit
+        for _ in range(ACTION_REPEAT):
+            u = u + np.clip(target - u, -twin._rate, twin._rate)
+            d.ctrl[:] = u
+            for _ in range(twin.substeps):
+                q0 = d.qpos[joints].copy()
+                mujoco.mj_step(m, d)
+                dq = d.qpos[joints] - q0
+                work += np.maximum(d.actuator_force * dq, 0.0)
+        if term or trunc:
+            break
+    assert info["energy_total_J"][:4].sum() > 1000.0
+    np.testing.assert_allclose(info["energy_total_J"], work, rtol=0.02, atol=5.0)
+
+
+def _hold_log_in_grapple(env, q6, lifted=True, log_offset=(0.0, 0.0, 0.0), yaw_offset=0.0):
+    m, d = env.model, env.data
+    env.reset(seed=0)
+    q = env.home_q.copy()
+    q[5] = q6
+    env.kinematics.set_pose(d, q)
+    mujoco.mj_kinematics(m, d)
+    centre = d.site("grapple_center").xpos.copy() + log_offset
+    gx = d.body("grapple").xmat.reshape(3, 3)[:, 0]
+    yaw = np.arctan2(gx[1], gx[0]) + yaw_offset
+    if not lifted:  # move the whole pose so that the log rests on the ground
+        centre[2] = 0.08
+    adr = m.joint("log").qposadr[0]
+    d.qpos[adr:adr + 3] = centre
+    d.qpos[adr + 3:adr + 7] = (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2))
+    mujoco.mj_forward(m, d)
+
+
+def test_success_predicate_on_crafted_states(env):
+    closed = env.closed_q6_m
+    _hold_log_in_grapple(env, q6=0.5 * closed)
+    assert env.is_success()
+    _hold_log_in_grapple(env, q6=closed + 0.02)  # claws open: the log could fall out
+    assert not env.is_success()
+    _hold_log_in_grapple(env, q6=0.5 * closed, log_offset=(0.0, 0.6, 0.0))  # beside the claws
+    assert not env.is_success()
+    _hold_log_in_grapple(env, q6=0.5 * closed, log_offset=(0.0, 0.0, 0.5))  # above the head
+    assert not env.is_success()
+    _hold_log_in_grapple(env, q6=0.5 * closed, yaw_offset=np.pi / 2)  # across the closing plane
+    assert not env.is_success()
+    _hold_log_in_grapple(env, q6=0.5 * closed, lifted=False)
+    assert not env.is_success()
+
+
+def test_closed_means_tip_gap_below_log_diameter(env):
+    assert env.claw_tip_gap_m(env.closed_q6_m) == pytest.approx(0.16, abs=1e-3)
+    assert env.claw_tip_gap_m(env.closed_q6_m - 0.005) < 0.16
+    assert env.claw_tip_gap_m(env.model.joint("q6").range[1]) > 1.0  # fully open: about 1.3 m
+
+
+def test_timeout_after_2000_time_steps(env):
+    env.reset(seed=1)
+    for k in range(MAX_TIME_STEPS // ACTION_REPEAT):
+        _, _, term, trunc, info = env.step(np.zeros(6))
+        if term or trunc:
+            break
+    assert trunc and not term
+    assert info["termination"] == "timeout"
+    assert info["cycle_time_s"] == pytest.approx(40.0)
+
+
+def test_limit_force_termination_has_zero_return(env):
+    env.reset(seed=2)
+    total = 0.0
+    for _ in range(400):
+        _, r, term, trunc, info = env.step(np.array([0, 0, 1.0, 0, 0, 0]))  # drive q3 into its limit
+        total += r
+        if term or trunc:
+            break
+    assert term and info["termination"] == "limit_force"
+    assert total == pytest.approx(0.0, abs=1e-9)
+
+
+def test_bunk_collision_termination(env):
+    env.reset(seed=3)
+    total = 0.0
+    for _ in range(400):
+        _, r, term, trunc, info = env.step(np.array([0, -1.0, 0, 0, 0, 0]))  # lower the booms onto the bunk
+        total += r
+        if term or trunc:
+            break
+    assert term and info["termination"] == "bunk_collision"
+    assert total == pytest.approx(0.0, abs=1e-9)
+
+
+def test_lessons():
+    env = CraneGraspEnv(log_length_m=1.5)
+    lessons = env.lessons
+    first = lessons[0].plane_height_m
+    assert all(l.plane_height_m == first for l in lessons[:4])
+    sizes = [l.area_m[1] - l.area_m[0] for l in lessons[:4]]
+    assert sizes == sorted(sizes) and sizes[0] < sizes[-1]
+    drops = np.diff([l.plane_height_m for l in lessons[3:]])
+    np.testing.assert_allclose(drops[:-1], -0.1, atol=1e-9)
+    assert -0.1 - 1e-9 <= drops[-1] < 0
+    assert lessons[-1].on_ground and not any(l.on_ground for l in lessons[:-1])
+    assert not any(l.plane_claw_collision for l in lessons[:4])
+    assert all(l.plane_claw_collision for l in lessons[4:])
+    for k in (0, 10, len(lessons) - 1):
+        env.set_lesson(k)
+        _, info = env.reset(seed=0)
+        z = env.data.body("log").xpos[2]
+        assert z == pytest.approx(lessons[k].plane_height_m + 0.08, abs=0.01)
+        assert info["lesson"] == k and info["plane_height_m"] == lessons[k].plane_height_m
+    for bad in (-1, len(lessons), 2.5, "3", True):
+        with pytest.raises(ValueError, match=r"lesson must be None or an integer in 0\.\."):
+            env.set_lesson(bad)
+
+
+def test_info_keys(env):
+    env.reset(seed=0)
+    *_, info = env.step(env.action_space.sample())
+    for key in ("success", "termination", "cycle_time_s", "energy_J", "energy_total_J",
+                "boom_tip_pos_m", "boom_tip_vel_m_s"):
+        assert key in info
+    assert info["energy_J"].shape == (6,)
+    assert info["cycle_time_s"] == pytest.approx(2 * TIME_STEP_S)
+
+
+def test_energy_scaled_success_reward():
+    plain, scaled = CraneGraspEnv(), CraneGraspEnv(energy=True, energy_scale_J=10_000.0)
+    from cranebench.controllers import ScriptedController
+
+    rewards = []
+    for env in (plain, scaled):
+        ctrl = ScriptedController(env.model)
+        obs, _ = env.reset(seed=0)
+        done = False
+        while not done:
+            obs, r, term, trunc, info = env.step(ctrl.predict(obs))
+            done = term or trunc
+        assert info["success"]
+        rewards.append((r, info["energy_q1_q4_J"]))
+    (r_plain, e), (r_scaled, e2) = rewards
+    assert e == pytest.approx(e2)
+    assert r_plain == pytest.approx(100.0)
+    assert r_scaled == pytest.approx(100.0 / (1 + e / 10_000.0))
+
+
+def test_render_rgb_array():
+    env = CraneGraspEnv(render_mode="rgb_array", width=160, height=120)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8
+    assert frame.std() > 5  # an image, not a blank buffer
+    env.close()

@@ -1,0 +1,85 @@
+import mujoco
+import numpy as np
+import pytest
+
+from cranebench.env import CraneGraspEnv
+from cranebench.model import CraneKinematics, crane_mass_kg, load_model, subtree_bodies
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model()
+
+
+def test_masses_follow_the_paper(model):
+    # Paper, sec. III-B: 16,800 kg machine, ~2,000 kg crane, smallest body ~6 kg (ratio > 1000).
+    crane = subtree_bodies(model, "pillar")
+    machine = crane_mass_kg(model) + model.body("vehicle").mass[0]
+    assert machine == pytest.approx(16_800, rel=0.005)
+    assert crane_mass_kg(model) == pytest.approx(2_000, rel=0.03)
+    smallest = model.body_mass[crane].min()
+    assert smallest == pytest.approx(6.0, abs=0.5)
+    assert machine / smallest > 1000
+
+
+def test_reach_is_seven_metres(model):
+    kin = CraneKinematics(model)
+    data = mujoco.MjData(model)
+    # Both booms level and the telescope fully out: the longest horizontal reach.
+    q = np.array([0.0, kin.lift.extension_of(0.0), kin.jib.extension_of(0.0), model.joint("q4").range[1], 0, 0])
+    kin.set_pose(data, q)
+    mujoco.mj_kinematics(model, data)
+    tip = data.site("boom_tip").xpos
+    axis = data.body("pillar").xpos
+    assert np.hypot(*(tip - axis)[:2]) == pytest.approx(7.0, abs=0.05)
+
+
+def test_log_dimensions(model):
+    log = model.geom("log")
+    assert log.size[0] == pytest.approx(0.08)
+    assert 2 * log.size[1] == pytest.approx(3.0)
+    assert model.body("log").mass[0] == pytest.approx(50.0)
+    short = CraneGraspEnv(log_length_m=1.5).model
+    assert 2 * short.geom("log").size[1] == pytest.approx(1.5)
+    # The inertia of the shorter log is the compiler's, not the 3 m log's.
+    assert short.body("log").inertia.max() < model.body("log").inertia.max() / 3
+
+
+def test_cylinder_loops_close_at_any_pose(model):
+    kin = CraneKinematics(model)
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    lo, hi = model.jnt_range[[model.joint(f"q{i}").id for i in range(1, 7)]].T
+    for _ in range(20):
+        kin.set_pose(data, rng.uniform(lo, hi))
+        mujoco.mj_forward(model, data)
+        eq_rows = data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+        assert np.abs(data.efc_pos[eq_rows]).max() < 1e-3  # m (rad for the claw couplings)
+
+
+def test_loop_tables_invert(model):
+    kin = CraneKinematics(model)
+    for loop in (kin.lift, kin.jib):
+        lo, hi = model.joint(loop.slide).range
+        for ext in np.linspace(lo, hi, 7):
+            assert loop.extension_of(loop.angle_of(ext)) == pytest.approx(ext, abs=1e-4)
+
+
+def test_random_controls_are_stable():
+    """10,000 control steps of random, rate-limited controls from several starts: no warning, no NaN."""
+    env = CraneGraspEnv()
+    m, d = env.model, env.data
+    rng = np.random.default_rng(1)
+    for start in range(4):
+        env.set_lesson(int(rng.integers(0, len(env.lessons))))
+        env.reset(seed=start)
+        u = np.zeros(6)
+        for k in range(2500):
+            if k % 25 == 0:
+                target = rng.uniform(-1, 1, 6) * env.speed_limit
+            u += np.clip(target - u, -env._rate, env._rate)
+            d.ctrl[:] = u
+            for _ in range(env.substeps):
+                mujoco.mj_step(m, d)
+            assert not d.warning.number.any(), f"start {start}, step {k}: {d.warning.number}"
+            assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
