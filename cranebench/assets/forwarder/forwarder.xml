@@ -44,7 +44,7 @@
   <worldbody>
     <body name="vehicle" childclass="forwarder">
       <!-- 16,800 kg machine less the ~2,000 kg crane (paper, sec. III-B). -->
-      <inertial pos="0.2 0 1.0" mass="14814" diaginertia="12000 60000 65000"/>
+      <inertial pos="0.2 0 1.0" mass="14816" diaginertia="12000 60000 65000"/>
       <geom name="front_frame" class="vehicle_col" type="box" pos="2.4 0 1.1" size="1.6 1.0 0.5"/>
       <geom name="cab" class="vehicle_col" type="box" pos="2.9 0 2.15" size="0.8 0.8 0.55" rgba="0.2 0.35 0.2 0.8"/>
       <geom name="rear_frame" class="vehicle_col" type="box" pos="-2.4 0 1.25" size="2.6 0.7 0.25"/>
@@ -169,11 +169,11 @@
 
   <equality>
     <!-- Closed kinematic loops of the two boom cylinders (anchor in the rod frame). -->
-    <connect name="lift_cyl_loop" body1="lift_cyl_rod" body2="inner_boom" anchor="1.379 0 0" solref="0.004 1"/>
-    <connect name="jib_cyl_loop" body1="jib_cyl_rod" body2="outer_boom" anchor="1.15 0 0" solref="0.004 1"/>
+    <connect name="lift_cyl_loop" body1="lift_cyl_rod" body2="inner_boom" anchor="1.379 0 0" solref="0.008 1"/>
+    <connect name="jib_cyl_loop" body1="jib_cyl_rod" body2="outer_boom" anchor="1.15 0 0" solref="0.008 1"/>
     <!-- The grapple cylinder drives both claws symmetrically: claw angle = 6.0 rad/m x q6. -->
-    <joint name="claw_right_drive" joint1="claw_right" joint2="q6" polycoef="0 6.0 0 0 0" solref="0.004 1"/>
-    <joint name="claw_left_drive" joint1="claw_left" joint2="q6" polycoef="0 6.0 0 0 0" solref="0.004 1"/>
+    <joint name="claw_right_drive" joint1="claw_right" joint2="q6" polycoef="0 6.0 0 0 0" solref="0.008 1"/>
+    <joint name="claw_left_drive" joint1="claw_left" joint2="q6" polycoef="0 6.0 0 0 0" solref="0.008 1"/>
   </equality>
 
   <actuator>

@@ -25,11 +25,12 @@
     <geom name="ground" type="plane" size="0 0 0.05" material="groundplane" contype="1" conaffinity="0" friction="0.8 0.02 0.002"/>
     <!-- Curriculum plane: carries the log above the ground in the early lessons (paper, sec. III-D). -->
     <body name="lesson_plane" mocap="true" pos="0 0 -1">
-      <geom name="lesson_plane" type="box" size="6 6 0.05" pos="0 0 -0.05" material="lesson_plane" contype="8" conaffinity="0" friction="0.8 0.02 0.002"/>
+      <geom name="lesson_plane" type="box" size="6 6 0.05" pos="0 0 -0.05" material="lesson_plane" mass="0" contype="8" conaffinity="0" friction="0.8 0.02 0.002"/>
     </body>
+    <!-- Rolling friction 0.02 m: a log bedded in forest soil does not roll down a 17.6% slope (estimate). -->
     <body name="log" pos="-1 -4 0.08">
       <freejoint name="log"/>
-      <geom name="log" type="cylinder" size="0.08 1.5" euler="0 1.5708 0" mass="50" material="wood" contype="4" conaffinity="27" friction="0.7 0.02 0.005" condim="6"/>
+      <geom name="log" type="cylinder" size="0.08 1.5" euler="0 1.5708 0" mass="50" material="wood" contype="4" conaffinity="27" friction="0.7 0.02 0.02" condim="6"/>
     </body>
   </worldbody>
 </mujoco>
