@@ -18,7 +18,7 @@ err = Console(stderr=True)
 
 
 def _fail(message: str, code: int = 2) -> None:
-    err.print(f"[bold red]error:[/] {message}", highlight=False)
+    err.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -64,6 +64,118 @@ def train(
         err.print(f"interrupted: checkpoint written to {policies_dir / config.name}; continue with --resume")
         raise typer.Exit(130)
     console.print(f"policy written to {out}")
+
+
+@app.command("eval")
+def eval_(
+    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, or a path to a saved SB3 policy.")],
+    perturb: Annotated[Optional[list[str]], typer.Option("--perturb", "-p", help="Preset or kind, with optional parameters: slope, slope:grade=0.25. Repeat to compose.")] = None,
+    sweep: Annotated[Optional[str], typer.Option(help="One parameter over values, e.g. slope:grade=0,0.05,...,0.3; one evaluation per value.")] = None,
+    episodes: Annotated[int, typer.Option(help="Episodes per condition.")] = 1000,
+    seed: Annotated[int, typer.Option(help="Base seed; episode i is seeded from (seed, i).")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    batch: Annotated[int, typer.Option(help="Environments stepped together in each worker.")] = 8,
+    trajectories: Annotated[int, typer.Option(help="Keep boom-tip traces of this many episodes.")] = 5,
+    results: Annotated[Path, typer.Option(help="Results store.")] = Path("results"),
+) -> None:
+    """Evaluate POLICY over many seeded episodes under a perturbation and keep every episode's record."""
+    from cranebench.evaluation import EvalConfig, EvaluationError, evaluate
+    from cranebench.perturbations import PerturbationError, parse_spec, parse_sweep
+    from cranebench.policies import PolicyError, resolve
+
+    specs = list(perturb or [])
+    try:
+        resolve(policy)
+        for spec in specs:
+            parse_spec(spec)
+        conditions = [tuple(specs)]
+        if sweep:
+            name, param, values = parse_sweep(sweep)
+            conditions = [tuple(specs) + (f"{name}:{param}={v}",) for v in values]
+            for c in conditions:
+                parse_spec(c[-1])
+        for cond in conditions:
+            config = EvalConfig(policy=policy, perturb=cond, episodes=episodes, seed=seed, workers=workers,
+                                batch=batch, trajectories=trajectories, results_dir=str(results))
+            config.validate()
+            frame = _run_eval(config)
+            _print_summary(config, frame)
+    except (PerturbationError, PolicyError, EvaluationError) as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        err.print("interrupted: every finished episode is kept; run the same command to continue")
+        raise typer.Exit(130)
+
+
+def _run_eval(config):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from cranebench.evaluation import evaluate
+
+    label = " + ".join(config.perturb) or "nominal"
+    with Progress(TextColumn(f"[bold]{config.policy}[/] {label}"), BarColumn(),
+                  TextColumn("{task.completed}/{task.total} episodes"),
+                  TextColumn("success {task.fields[rate]:.1%}"), TextColumn("{task.fields[eps]:.1f} ep/s"),
+                  TimeRemainingColumn(), console=err, transient=False) as bar:
+        task = bar.add_task("eval", total=config.episodes, rate=0.0, eps=0.0)
+        start = {}
+
+        def update(done, total, successes, elapsed):
+            start.setdefault("done", done)
+            new = done - start["done"]
+            bar.update(task, completed=done, rate=successes / done if done else 0.0,
+                       eps=new / elapsed if elapsed > 0 else 0.0)
+
+        return evaluate(config, progress=update, command=_command_line())
+
+
+def _print_summary(config, frame) -> None:
+    from rich.table import Table
+
+    s = frame.attrs["summary"]
+    lo, hi = s["success_ci95"]
+    table = Table(title=f"{config.policy} | {' + '.join(config.perturb) or 'nominal'} | seed {config.seed}")
+    for col in ("episodes", "success (95% CI)", "cycle time mean / median (s)", "q1-q4 energy (kJ)", "retention (95% CI)"):
+        table.add_column(col)
+    ret = "-"
+    if "retention" in s and s["retention"] == s["retention"]:
+        rl, rh = s["retention_ci95"]
+        ret = f"{s['retention']:.1%} ({rl:.1%}-{rh:.1%})"
+    table.add_row(str(s["episodes"]), f"{s['success_rate']:.1%} ({lo:.1%}-{hi:.1%})",
+                  f"{s['cycle_time_mean_s']:.2f} / {s['cycle_time_median_s']:.2f}",
+                  f"{s['energy_q1_q4_mean_J'] / 1e3:.1f}", ret)
+    console.print(table)
+    console.print(f"records: {frame.attrs['dir']}")
+
+
+@app.command("perturbations")
+def list_perturbations() -> None:
+    """List perturbation presets and kinds with their parameters."""
+    import dataclasses
+
+    from rich.table import Table
+
+    from cranebench.perturbations import KINDS, PerturbationError, presets
+
+    try:
+        found = presets()
+    except PerturbationError as exc:
+        _fail(str(exc))
+    table = Table(title="Presets (perturbations/*.toml)")
+    table.add_column("preset")
+    table.add_column("applies")
+    table.add_column("description")
+    for name, preset in found.items():
+        table.add_row(name, " + ".join(p.spec_string() for p in preset.perturbations) or "-", preset.description)
+    console.print(table)
+    kinds = Table(title="Kinds (use as --perturb KIND:param=value,...)")
+    kinds.add_column("kind")
+    kinds.add_column("parameters (default)")
+    kinds.add_column("what it does")
+    for kind, cls in KINDS.items():
+        params = ", ".join(f"{f.name}={f.default}" for f in dataclasses.fields(cls))
+        kinds.add_row(kind, params, cls.summary)
+    console.print(kinds)
 
 
 def main() -> None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import gymnasium as gym
 import mujoco
@@ -92,6 +92,8 @@ class CraneGraspEnv(gym.Env):
     | success_reward, shaping_weight | reward scales |
     | n_stack | number of stacked frames in an observation |
     | render_mode | None or "rgb_array" |
+    | perturbations | `cranebench.perturbations.Perturbation`s applied in memory |
+    | record_trace | add `info["trace"]`: boom tip (t, x, y, z, vx, vy, vz) at each 20 ms time step |
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(1 / (TIME_STEP_S * ACTION_REPEAT))}
@@ -109,6 +111,8 @@ class CraneGraspEnv(gym.Env):
         width: int = 640,
         height: int = 480,
         xml_path: str | Path = SCENE_XML,
+        perturbations: Sequence = (),
+        record_trace: bool = False,
     ):
         if log_length_m <= 2 * LOG_RADIUS_M:
             raise ValueError(f"log_length_m must exceed the log diameter {2 * LOG_RADIUS_M} m, got {log_length_m}")
@@ -116,16 +120,23 @@ class CraneGraspEnv(gym.Env):
             raise ValueError(f"n_stack must be at least 1, got {n_stack}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.perturbations = tuple(perturbations)
         spec = mujoco.MjSpec.from_file(str(xml_path))
         spec.geom("log").size[1] = log_length_m / 2
+        for p in self.perturbations:
+            p.edit_spec(spec)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
+        self.perturbation_state: dict[str, Any] = {}
+        self.perturbation_values: dict[str, float] = {}
+        self._perturb_rng = np.random.default_rng()
         self.log_length_m = float(log_length_m)
         self.energy = bool(energy)
         self.energy_scale_J = float(energy_scale_J)
         self.success_reward = float(success_reward)
         self.shaping_weight = float(shaping_weight)
         self.n_stack = int(n_stack)
+        self.record_trace = bool(record_trace)
         self.render_mode = render_mode
         self._width, self._height = width, height
         self._renderer = None
@@ -152,7 +163,8 @@ class CraneGraspEnv(gym.Env):
         crane_bodies = subtree_bodies(m, CRANE_ROOT)
         geom_body = m.geom_bodyid
         self._is_crane = np.isin(geom_body, crane_bodies)
-        self._is_vehicle = geom_body == self._vehicle_body
+        vehicle_bodies = sorted(set(subtree_bodies(m, VEHICLE_BODY)) - set(crane_bodies))
+        self._is_vehicle = np.isin(geom_body, vehicle_bodies)
         self._is_claw_r = np.isin(geom_body, [m.body("claw_right").id])
         self._is_claw_l = np.isin(geom_body, [m.body("claw_left").id])
         self._is_support = np.zeros(m.ngeom, bool)
@@ -163,6 +175,8 @@ class CraneGraspEnv(gym.Env):
         self.closed_q6_m = self._closed_q6()
         self.home_q = self._home_pose()
         self.lessons = self._build_lessons()
+        for p in self.perturbations:
+            p.apply(self)
         self.lesson = None
         self.set_lesson(lesson)
 
@@ -295,6 +309,13 @@ class CraneGraspEnv(gym.Env):
         d.qpos[a + 3:a + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
         d.act[self._act_ids] = q
         mujoco.mj_forward(m, d)
+        if seed is not None:  # a stream of its own, so perturbations leave the nominal draws alone
+            self._perturb_rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9E3779B9]))
+        self.perturbation_state = {}
+        self.perturbation_values = {}
+        for p in self.perturbations:
+            self.perturbation_values.update(p.on_reset(self, self._perturb_rng))
+        mujoco.mj_forward(m, d)
 
         self._u[:] = 0.0
         self._work[:] = 0.0
@@ -311,6 +332,7 @@ class CraneGraspEnv(gym.Env):
         target = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) * self.speed_limit
         dt = m.opt.timestep
         reason = ""
+        trace = [] if self.record_trace else None
         for _ in range(ACTION_REPEAT):
             self._u += np.clip(target - self._u, -self._rate, self._rate)
             d.ctrl[self._act_ids] = self._u
@@ -320,6 +342,8 @@ class CraneGraspEnv(gym.Env):
                 np.maximum(self._power, 0.0, out=self._power)
                 self._work += self._power * dt
             self._time_steps += 1
+            if trace is not None:
+                trace.append(self._tip_state())
             reason = self._check()
             if reason:
                 break
@@ -345,7 +369,16 @@ class CraneGraspEnv(gym.Env):
         obs = self._stack.reshape(-1).copy()
         terminated = bool(reason) and reason != "timeout"
         truncated = reason == "timeout"
-        return obs, float(reward), terminated, truncated, self._info(success)
+        info = self._info(success)
+        if trace is not None:
+            info["trace"] = np.array(trace)
+        return obs, float(reward), terminated, truncated, info
+
+    def _tip_state(self) -> np.ndarray:
+        """(t, x, y, z, vx, vy, vz) of the boom tip, world frame."""
+        vel = np.empty(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self._tip_site, vel, 0)
+        return np.concatenate([[self.cycle_time_s], self.data.site_xpos[self._tip_site], vel[3:]])
 
     # -- task logic ----------------------------------------------------------------------------
     def _check(self) -> str:
@@ -444,10 +477,13 @@ class CraneGraspEnv(gym.Env):
         if quat[0] < 0:
             quat = -quat
         ids = self._act_ids
-        return np.concatenate([
+        frame = np.concatenate([
             log_pos, quat, d.actuator_length[ids], d.actuator_velocity[ids],
             d.actuator_force[ids] / self.force_limit,
-        ]).astype(np.float32)
+        ])
+        for p in self.perturbations:
+            p.observe(self, frame, self._perturb_rng)
+        return frame.astype(np.float32)
 
     @property
     def energy_J(self) -> np.ndarray:
@@ -463,9 +499,7 @@ class CraneGraspEnv(gym.Env):
         return self._time_steps * TIME_STEP_S
 
     def _info(self, success: bool) -> dict[str, Any]:
-        d = self.data
-        vel = np.empty(6)
-        mujoco.mj_objectVelocity(self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._tip_site, vel, 0)
+        tip = self._tip_state()
         energy = self.energy_J
         return {
             "success": success,
@@ -475,8 +509,8 @@ class CraneGraspEnv(gym.Env):
             "energy_q1_q4_J": float(energy[:4].sum()),
             "energy_total_J": self._work.copy(),
             "grasp_initiated": self._work_grasp is not None,
-            "boom_tip_pos_m": d.site_xpos[self._tip_site].copy(),
-            "boom_tip_vel_m_s": vel[3:].copy(),
+            "boom_tip_pos_m": tip[1:4],
+            "boom_tip_vel_m_s": tip[4:7],
             "lesson": self.lesson,
             "plane_height_m": self.current_lesson.plane_height_m,
         }

@@ -1,0 +1,302 @@
+"""Batched, resumable, loss-free evaluation of a policy under a perturbation.
+
+Layout of one evaluation in the results store (`results/` by default):
+
+    results/<policy>/<condition>/seed<S>/
+        manifest.json       full config, package version, policy hash, perturbation parameters
+        episodes.jsonl      one record per finished episode, appended and flushed as it finishes
+        episodes.parquet    the same records as a table, written when the evaluation completes
+        trajectories/       boom-tip traces of the first `trajectories` episodes (Parquet, one each)
+        summary.json        success rate and interval, cycle times, energy, retention
+
+Episode i is seeded from (seed, i) alone, so a rerun, a resume or another worker count sees the
+same log placements and start states, and nominal and perturbed runs pair up episode by episode.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from cranebench import __version__
+from cranebench.perturbations import Perturbation, parse_spec
+from cranebench.policies import BatchActor, PolicyRef, resolve
+from cranebench.stats import paired_bootstrap_retention, wilson_interval
+
+RESULTS_DIR = Path("results")
+ACTUATOR_NAMES = ("q1", "q2", "q3", "q4", "q5", "q6")
+
+
+class EvaluationError(ValueError):
+    """Bad evaluation input or an inconsistent results store; the message says what is valid."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    policy: str
+    perturb: tuple[str, ...] = ()
+    episodes: int = 1000
+    seed: int = 0
+    workers: int = 1
+    batch: int = 8
+    trajectories: int = 5
+    results_dir: str = str(RESULTS_DIR)
+
+    def validate(self) -> None:
+        for name, value, low in (("episodes", self.episodes, 1), ("workers", self.workers, 1),
+                                 ("batch", self.batch, 1), ("trajectories", self.trajectories, 0)):
+            if not isinstance(value, int) or value < low:
+                raise EvaluationError(f"--{name} must be an integer >= {low}, got {value}")
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+def condition_key(perturbations: tuple[Perturbation, ...]) -> str:
+    if not perturbations:
+        return "nominal"
+    parts = []
+    for p in perturbations:
+        args = "_".join(f"{k}={v}" for k, v in p.params().items())
+        parts.append(f"{p.kind}_{args}" if args else p.kind)
+    return "+".join(parts)
+
+
+def run_dir(config: EvalConfig, ref: PolicyRef, perturbations) -> Path:
+    return Path(config.results_dir) / ref.name / condition_key(perturbations) / f"seed{config.seed}"
+
+
+# -- worker ----------------------------------------------------------------------------------
+def _record(info: dict, env, episode: int, seed: int, start_pose: tuple[float, ...]) -> dict:
+    d = env.data
+    q = [float(d.joint(a).qpos[0]) for a in ACTUATOR_NAMES]
+    rec = {
+        "episode": episode, "seed": seed, "success": bool(info["success"]),
+        "termination": info["termination"], "cycle_time_s": float(info["cycle_time_s"]),
+        "energy_q1_q4_J": float(info["energy_q1_q4_J"]),
+        "log_x_m": start_pose[0], "log_y_m": start_pose[1], "log_yaw_rad": start_pose[2],
+    }
+    for name, e in zip(ACTUATOR_NAMES, info["energy_J"]):
+        rec[f"energy_{name}_J"] = float(e)
+    for name, e in zip(ACTUATOR_NAMES, info["energy_total_J"]):
+        rec[f"energy_total_{name}_J"] = float(e)
+    for name, v in zip(ACTUATOR_NAMES, q):
+        rec[f"end_{name}"] = v
+    for key, v in env.perturbation_values.items():
+        rec[f"p_{key}"] = float(v)
+    return rec
+
+
+def _driver_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _worker(config: EvalConfig, ref: PolicyRef, episodes: list[int], out: mp.Queue, traj_dir: str,
+            driver_pid: int) -> None:
+    """Run `episodes` with `config.batch` envs in lockstep; put each finished record on `out`.
+
+    Exits on its own if the driver process is gone (killed), so no orphan keeps computing.
+    """
+    from cranebench.env import CraneGraspEnv
+
+    try:
+        perturbations = tuple(p for spec in config.perturb for p in parse_spec(spec))
+        actor = BatchActor(ref)
+        n = min(config.batch, len(episodes))
+        envs = [CraneGraspEnv(perturbations=perturbations, n_stack=ref.n_stack, record_trace=True) for _ in range(n)]
+        todo = list(episodes)[::-1]
+        slots: dict[int, dict] = {}
+
+        def start(slot: int) -> bool:
+            if not todo:
+                return False
+            ep = todo.pop()
+            seed = episode_seed(config.seed, ep)
+            obs, _ = envs[slot].reset(seed=seed)
+            actor.reset(slot, seed)
+            d = envs[slot].data
+            quat = d.body("log").xquat
+            yaw = float(2 * math.atan2(quat[3], quat[0]))
+            slots[slot] = {"episode": ep, "seed": seed, "obs": obs, "trace": [],
+                           "pose": (float(d.body("log").xpos[0]), float(d.body("log").xpos[1]), yaw)}
+            return True
+
+        for s in range(n):
+            start(s)
+        while slots:
+            if not _driver_alive(driver_pid):
+                return
+            active = sorted(slots)
+            obs = np.stack([slots[s]["obs"] for s in active])
+            actions = actor.act(active, obs)
+            for s, a in zip(active, actions):
+                state = slots[s]
+                o, _, term, trunc, info = envs[s].step(a)
+                state["obs"] = o
+                keep_trace = state["episode"] < config.trajectories
+                if keep_trace:
+                    state["trace"].append(info["trace"])
+                if term or trunc:
+                    if keep_trace:
+                        tr = np.concatenate(state["trace"])
+                        df = pd.DataFrame(tr, columns=["t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s"])
+                        path = Path(traj_dir) / f"episode_{state['episode']:06d}.parquet"
+                        tmp = path.with_suffix(".tmp")
+                        df.to_parquet(tmp, index=False)
+                        os.replace(tmp, path)
+                    out.put(("record", _record(info, envs[s], state["episode"], state["seed"], state["pose"])))
+                    del slots[s]
+                    start(s)
+        out.put(("done", None))
+    except Exception as exc:  # reported to the parent, which stops cleanly
+        out.put(("error", f"{type(exc).__name__}: {exc}"))
+
+
+# -- driver ----------------------------------------------------------------------------------
+def _read_records(path: Path) -> list[dict]:
+    records = []
+    if path.exists():
+        with open(path) as f:
+            for line in f:
+                try:
+                    records.append(json.loads(line))
+                except json.JSONDecodeError:  # a line cut short by a kill: that episode reruns
+                    break
+    return records
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def evaluate(config: EvalConfig, progress=None, command: str | None = None) -> pd.DataFrame:
+    """Run (or finish) an evaluation and return its per-episode records, sorted by episode.
+
+    `progress`, if given, is called as progress(done, total, successes, elapsed_s) after each
+    finished episode.
+    """
+    config.validate()
+    ref = resolve(config.policy)
+    perturbations = tuple(p for spec in config.perturb for p in parse_spec(spec))
+    out_dir = run_dir(config, ref, perturbations)
+    manifest = {
+        "policy": config.policy, "policy_name": ref.name, "policy_kind": ref.kind,
+        "policy_sha256": ref.sha256, "perturbations": [{"kind": p.kind, **p.params()} for p in perturbations],
+        "condition": condition_key(perturbations), "seed": config.seed, "version": __version__,
+    }
+    manifest_path = out_dir / "manifest.json"
+    if manifest_path.exists():
+        old = json.loads(manifest_path.read_text())
+        for key in ("policy_sha256", "perturbations", "seed"):
+            if old.get(key) != manifest[key]:
+                raise EvaluationError(f"{out_dir} holds results with a different {key} "
+                                      f"({old.get(key)!r}); delete it or pass another --results directory")
+    (out_dir / "trajectories").mkdir(parents=True, exist_ok=True)
+    manifest["config"] = asdict(config)
+    manifest["command"] = command
+    _atomic_write(manifest_path, json.dumps(manifest, indent=2) + "\n")
+
+    log_path = out_dir / "episodes.jsonl"
+    records = _read_records(log_path)
+    # Rewrite the log without any torn last line before appending to it.
+    _atomic_write(log_path, "".join(json.dumps(r) + "\n" for r in records))
+    done = {r["episode"] for r in records}
+    todo = [i for i in range(config.episodes) if i not in done]
+    successes = sum(r["success"] for r in records if r["episode"] < config.episodes)
+    finished = sum(1 for r in records if r["episode"] < config.episodes)
+    t0 = time.time()
+    if progress:
+        progress(finished, config.episodes, successes, 0.0)
+
+    if todo:
+        ctx = mp.get_context("forkserver")
+        results: mp.Queue = ctx.Queue()
+        n_workers = min(config.workers, len(todo))
+        shares = [todo[w::n_workers] for w in range(n_workers)]
+        procs = [ctx.Process(target=_worker, args=(config, ref, share, results, str(out_dir / "trajectories"), os.getpid()),
+                             daemon=True)
+                 for share in shares]
+        for p in procs:
+            p.start()
+        running = len(procs)
+        try:
+            with open(log_path, "a") as log:
+                while running:
+                    try:
+                        kind, payload = results.get(timeout=1.0)
+                    except queue.Empty:
+                        if not any(p.is_alive() for p in procs):
+                            raise EvaluationError("an evaluation worker died; finished episodes are kept, rerun the same command to continue") from None
+                        continue
+                    if kind == "record":
+                        log.write(json.dumps(payload) + "\n")
+                        log.flush()
+                        os.fsync(log.fileno())
+                        records.append(payload)
+                        finished += 1
+                        successes += payload["success"]
+                        if progress:
+                            progress(finished, config.episodes, successes, time.time() - t0)
+                    elif kind == "done":
+                        running -= 1
+                    else:
+                        raise EvaluationError(f"evaluation worker failed: {payload}")
+        finally:
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join()
+
+    frame = pd.DataFrame([r for r in records if r["episode"] < config.episodes]).sort_values("episode")
+    frame = frame.reset_index(drop=True)
+    tmp = out_dir / "episodes.parquet.tmp"
+    frame.to_parquet(tmp, index=False)
+    os.replace(tmp, out_dir / "episodes.parquet")
+    summary = summarize(frame)
+    nominal = Path(config.results_dir) / ref.name / "nominal" / f"seed{config.seed}" / "episodes.parquet"
+    if perturbations and nominal.exists():
+        summary.update(retention(frame, pd.read_parquet(nominal)))
+    _atomic_write(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    frame.attrs["summary"] = summary
+    frame.attrs["dir"] = str(out_dir)
+    return frame
+
+
+def summarize(frame: pd.DataFrame) -> dict:
+    n = len(frame)
+    k = int(frame["success"].sum())
+    lo, hi = wilson_interval(k, n)
+    ok = frame[frame["success"]]
+    return {
+        "episodes": n, "successes": k, "success_rate": k / n if n else math.nan,
+        "success_ci95": [lo, hi],
+        "cycle_time_mean_s": float(ok["cycle_time_s"].mean()) if k else math.nan,
+        "cycle_time_median_s": float(ok["cycle_time_s"].median()) if k else math.nan,
+        "energy_q1_q4_mean_J": float(ok["energy_q1_q4_J"].mean()) if k else math.nan,
+        "terminations": {str(t): int(c) for t, c in frame["termination"].value_counts().items()},
+    }
+
+
+def retention(perturbed: pd.DataFrame, nominal: pd.DataFrame) -> dict:
+    """Perturbed over nominal success on the episodes both hold, with a paired bootstrap interval."""
+    pairs = perturbed[["episode", "success"]].merge(nominal[["episode", "success"]], on="episode",
+                                                     suffixes=("_perturbed", "_nominal"))
+    r, lo, hi = paired_bootstrap_retention(pairs["success_perturbed"].to_numpy(), pairs["success_nominal"].to_numpy())
+    return {"retention": r, "retention_ci95": [lo, hi], "paired_episodes": len(pairs)}

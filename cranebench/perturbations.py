@@ -1,0 +1,384 @@
+"""Perturbations of the grasping task: a registry of kinds, and named presets as TOML data.
+
+A perturbation changes the in-memory model (`edit_spec` before compilation, `apply` after, with
+`restore` putting the stored defaults back), draws per-episode values at reset from its own
+generator, and may corrupt observations. It never edits XML on disk.
+
+Per-episode draws come from a generator derived from the episode's reset seed, separate from
+the environment's own stream, so a nominal and a perturbed run with the same seeds share every
+log placement and initial state (common random numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+
+from cranebench.env import LOG_RADIUS_M, OBS_LOG_POS, OBS_LOG_QUAT
+from cranebench.model import CRANE_ROOT, VEHICLE_BODY, subtree_bodies
+
+# Presets live in the top-level perturbations/ folder; one in the working directory comes first,
+# so users can add their own next to their results.
+PACKAGE_PRESETS_DIR = Path(__file__).resolve().parent.parent / "perturbations"
+
+
+def preset_dirs(directory: Path | None = None) -> list[Path]:
+    if directory is not None:
+        return [Path(directory)]
+    local = Path.cwd() / "perturbations"
+    dirs = [local] if local.is_dir() and local.resolve() != PACKAGE_PRESETS_DIR else []
+    return dirs + [PACKAGE_PRESETS_DIR]
+
+
+class PerturbationError(ValueError):
+    """A perturbation name, parameter or preset file is invalid; the message says what is valid."""
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """Base class. Subclasses are frozen dataclasses whose fields are the kind's parameters."""
+
+    kind: ClassVar[str] = ""
+    summary: ClassVar[str] = ""
+
+    def validate(self) -> None:
+        """Raise PerturbationError for invalid parameter values."""
+
+    def edit_spec(self, spec: mujoco.MjSpec) -> None:
+        """Structural changes, made to the spec before it is compiled."""
+
+    def apply(self, env) -> None:
+        """Change the compiled in-memory model; keep what `restore` needs."""
+
+    def restore(self, env) -> None:
+        """Put back what `apply` changed."""
+
+    def on_reset(self, env, rng: np.random.Generator) -> dict[str, float]:
+        """Per-episode draws and state changes after the nominal reset; returns recorded values."""
+        return {}
+
+    def observe(self, env, frame: np.ndarray, rng: np.random.Generator) -> None:
+        """Corrupt one observation frame in place."""
+
+    def params(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def spec_string(self) -> str:
+        args = ",".join(f"{k}={v}" for k, v in self.params().items())
+        return f"{self.kind}:{args}" if args else self.kind
+
+
+def _positive(name: str, value: float, allow_zero: bool = True) -> None:
+    if not (value >= 0 if allow_zero else value > 0) or not math.isfinite(value):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise PerturbationError(f"{name} must be a finite number {bound}, got {value}")
+
+
+@dataclass(frozen=True)
+class Slope(Perturbation):
+    """The forwarder and the log stand on a uniform slope.
+
+    Gravity is tilted in the vehicle frame, which is exact for a machine and a log resting on a
+    tilted plane. `heading_deg` is the uphill direction measured from the vehicle's forward (+x)
+    axis toward its left (+y): 0 puts the nose uphill, with the log area (on the right) level with
+    the machine; 90 puts the log area downhill, -90 uphill.
+    """
+
+    kind: ClassVar[str] = "slope"
+    summary: ClassVar[str] = "uphill slope of the ground under machine and log (paper: 17.6%)"
+    grade: float = 0.176
+    heading_deg: float = 0.0
+
+    def validate(self) -> None:
+        if not -1.0 <= self.grade <= 1.0:
+            raise PerturbationError(f"slope grade must be in [-1, 1] (rise over run), got {self.grade}")
+
+    def apply(self, env) -> None:
+        g = env.model.opt.gravity.copy()
+        object.__setattr__(self, "_gravity", g)
+        theta = math.atan(self.grade)
+        h = math.radians(self.heading_deg)
+        mag = float(np.linalg.norm(g))
+        downhill = -np.array([math.cos(h), math.sin(h), 0.0])
+        env.model.opt.gravity[:] = mag * (math.sin(theta) * downhill - math.cos(theta) * np.array([0, 0, 1.0]))
+
+    def restore(self, env) -> None:
+        env.model.opt.gravity[:] = self._gravity
+
+
+@dataclass(frozen=True)
+class Mass(Perturbation):
+    """Every crane body's mass, and its inertia with it, is scaled by `scale` (paper: +5%)."""
+
+    kind: ClassVar[str] = "mass"
+    summary: ClassVar[str] = "scale the mass and inertia of every crane body (paper: 1.05)"
+    scale: float = 1.05
+
+    def validate(self) -> None:
+        _positive("mass scale", self.scale, allow_zero=False)
+
+    def apply(self, env) -> None:
+        ids = subtree_bodies(env.model, CRANE_ROOT)
+        object.__setattr__(self, "_saved", (ids, env.model.body_mass[ids].copy(), env.model.body_inertia[ids].copy()))
+        env.model.body_mass[ids] *= self.scale
+        env.model.body_inertia[ids] *= self.scale
+        mujoco.mj_setConst(env.model, env.data)
+
+    def restore(self, env) -> None:
+        ids, mass, inertia = self._saved
+        env.model.body_mass[ids] = mass
+        env.model.body_inertia[ids] = inertia
+        mujoco.mj_setConst(env.model, env.data)
+
+
+@dataclass(frozen=True)
+class PositionNoise(Perturbation):
+    """The observed log position lies on a sphere of `radius_m` around the true one.
+
+    The direction is drawn uniformly on the sphere once per episode, or at every observation with
+    `per_step = true`.
+    """
+
+    kind: ClassVar[str] = "position-noise"
+    summary: ClassVar[str] = "observed log position on a sphere of radius_m around the truth"
+    radius_m: float = LOG_RADIUS_M
+    per_step: bool = False
+
+    def validate(self) -> None:
+        _positive("position-noise radius_m", self.radius_m)
+
+    @staticmethod
+    def _direction(rng: np.random.Generator) -> np.ndarray:
+        v = rng.standard_normal(3)
+        return v / np.linalg.norm(v)
+
+    def on_reset(self, env, rng) -> dict[str, float]:
+        d = self._direction(rng)
+        env.perturbation_state["position_noise_dir"] = d
+        return {"noise_dx_m": float(self.radius_m * d[0]), "noise_dy_m": float(self.radius_m * d[1]),
+                "noise_dz_m": float(self.radius_m * d[2])}
+
+    def observe(self, env, frame, rng) -> None:
+        d = self._direction(rng) if self.per_step else env.perturbation_state["position_noise_dir"]
+        frame[OBS_LOG_POS] += self.radius_m * d
+
+
+@dataclass(frozen=True)
+class OrientationNoise(Perturbation):
+    """The observed log yaw is off the true one by `yaw_deg` in the horizontal plane.
+
+    `mode = "sign"` draws +yaw_deg or -yaw_deg per episode (the paper's +-10 deg); `"uniform"` draws
+    uniformly in [-yaw_deg, yaw_deg].
+    """
+
+    kind: ClassVar[str] = "orientation-noise"
+    summary: ClassVar[str] = "observed log yaw off by +-yaw_deg (paper: 10)"
+    yaw_deg: float = 10.0
+    mode: str = "sign"
+
+    def validate(self) -> None:
+        _positive("orientation-noise yaw_deg", self.yaw_deg)
+        if self.mode not in ("sign", "uniform"):
+            raise PerturbationError(f"orientation-noise mode must be 'sign' or 'uniform', got {self.mode!r}")
+
+    def on_reset(self, env, rng) -> dict[str, float]:
+        if self.mode == "sign":
+            offset = self.yaw_deg * (1.0 if rng.random() < 0.5 else -1.0)
+        else:
+            offset = float(rng.uniform(-self.yaw_deg, self.yaw_deg))
+        half = math.radians(offset) / 2
+        env.perturbation_state["yaw_quat"] = np.array([math.cos(half), 0.0, 0.0, math.sin(half)])
+        return {"yaw_offset_deg": offset}
+
+    def observe(self, env, frame, rng) -> None:
+        out = np.empty(4)
+        mujoco.mju_mulQuat(out, env.perturbation_state["yaw_quat"], frame[OBS_LOG_QUAT].astype(np.float64))
+        frame[OBS_LOG_QUAT] = out if out[0] >= 0 else -out
+
+
+WHEELS = ("wheel_front_left", "wheel_front_right", "wheel_mid_left", "wheel_mid_right",
+          "wheel_rear_left", "wheel_rear_right")
+
+
+@dataclass(frozen=True)
+class DynamicVehicle(Perturbation):
+    """The forwarder is free: its body rests on six wheels with compliant tires on the ground.
+
+    The vehicle body gets a free joint and each wheel becomes a body on a vertical spring-damper
+    (the tire) of `tire_stiffness_N_m` and `tire_damping_N_s_m`, so crane motion rocks the
+    16,800 kg machine (total mass unchanged: the wheels' mass comes out of the body's). Each
+    episode first lets the machine settle on its tires for `settle_s`.
+    """
+
+    kind: ClassVar[str] = "dynamic-vehicle"
+    summary: ClassVar[str] = "free vehicle body on six compliant tires, rocked by the crane"
+    tire_stiffness_N_m: float = 900_000.0  # estimate: about 3 cm static deflection per tire
+    tire_damping_N_s_m: float = 30_000.0  # estimate: about 0.2 of critical for a sixth of the machine
+    wheel_mass_kg: float = 250.0  # estimate
+    settle_s: float = 1.5
+
+    def validate(self) -> None:
+        _positive("dynamic-vehicle tire_stiffness_N_m", self.tire_stiffness_N_m, allow_zero=False)
+        _positive("dynamic-vehicle tire_damping_N_s_m", self.tire_damping_N_s_m)
+        _positive("dynamic-vehicle wheel_mass_kg", self.wheel_mass_kg, allow_zero=False)
+        _positive("dynamic-vehicle settle_s", self.settle_s)
+
+    def edit_spec(self, spec: mujoco.MjSpec) -> None:
+        vehicle = spec.body(VEHICLE_BODY)
+        vehicle.add_freejoint(name="vehicle")
+        vehicle.mass -= len(WHEELS) * self.wheel_mass_kg
+        axle = [math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0]  # cylinder axis along y
+        for name in WHEELS:
+            old = spec.geom(name)
+            pos, size, rgba = old.pos.copy(), old.size.copy(), old.rgba.copy()
+            spec.delete(old)
+            hub = vehicle.add_body(name=f"{name}_hub", pos=pos)
+            hub.add_joint(name=f"{name}_tire", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1],
+                          stiffness=self.tire_stiffness_N_m, damping=self.tire_damping_N_s_m,
+                          range=[-0.2, 0.2])
+            hub.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=size, quat=axle,
+                         rgba=rgba, mass=self.wheel_mass_kg, contype=1, conaffinity=1, group=3,
+                         friction=[1.0, 0.005, 0.0001])
+
+    def on_reset(self, env, rng) -> dict[str, float]:
+        m, d = env.model, env.data
+        steps = int(round(self.settle_s / m.opt.timestep))
+        for _ in range(steps):  # crane servos hold their start positions meanwhile
+            mujoco.mj_step(m, d)
+        d.time = 0.0
+        adr = m.joint("vehicle").qposadr[0]
+        return {"vehicle_sink_m": float(-(d.qpos[adr + 2] - m.qpos0[adr + 2]))}
+
+
+KINDS: dict[str, type[Perturbation]] = {
+    cls.kind: cls for cls in (Slope, Mass, PositionNoise, OrientationNoise, DynamicVehicle)
+}
+
+
+# -- presets and specs ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    description: str
+    perturbations: tuple[Perturbation, ...]
+    path: Path | None = None
+
+
+def _build(kind: str, params: dict[str, Any], where: str) -> Perturbation:
+    if kind not in KINDS:
+        raise PerturbationError(f"{where}: unknown perturbation kind {kind!r}; valid kinds: {', '.join(sorted(KINDS))}")
+    cls = KINDS[kind]
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in params:
+        if key not in fields:
+            raise PerturbationError(f"{where}: {kind} has no parameter {key!r}; valid: {', '.join(fields) or 'none'}")
+    typed = {}
+    for key, value in params.items():
+        default = fields[key].default
+        try:
+            if isinstance(default, bool):
+                if isinstance(value, str):
+                    if value.lower() not in ("true", "false"):
+                        raise ValueError
+                    value = value.lower() == "true"
+                typed[key] = bool(value)
+            elif isinstance(default, (int, float)):
+                typed[key] = float(value)
+            else:
+                typed[key] = str(value)
+        except ValueError:
+            raise PerturbationError(f"{where}: {kind} parameter {key} must be a {type(default).__name__}, got {value!r}") from None
+    p = cls(**typed)
+    p.validate()
+    return p
+
+
+def load_preset(path: Path) -> Preset:
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise PerturbationError(f"{path}: malformed TOML: {exc}") from None
+    entries = data.get("perturbation", [])
+    if not isinstance(entries, list):
+        raise PerturbationError(f"{path}: 'perturbation' must be an array of tables ([[perturbation]])")
+    items = []
+    for i, entry in enumerate(entries):
+        entry = dict(entry)
+        kind = entry.pop("kind", None)
+        if kind is None:
+            raise PerturbationError(f"{path}: [[perturbation]] number {i + 1} has no 'kind'; valid kinds: {', '.join(sorted(KINDS))}")
+        items.append(_build(kind, entry, str(path)))
+    return Preset(path.stem, str(data.get("description", "")), tuple(items), path)
+
+
+def _preset_path(name: str, directory: Path | None) -> Path | None:
+    for d in preset_dirs(directory):
+        if (d / f"{name}.toml").exists():
+            return d / f"{name}.toml"
+    return None
+
+
+def presets(directory: Path | None = None) -> dict[str, Preset]:
+    found: dict[str, Preset] = {}
+    for d in preset_dirs(directory):
+        for p in sorted(d.glob("*.toml")):
+            found.setdefault(p.stem, load_preset(p))
+    return found
+
+
+def parse_spec(spec: str, directory: Path | None = None) -> tuple[Perturbation, ...]:
+    """`NAME[:key=value,...]`, where NAME is a preset or a kind; parameters override the preset's."""
+    name, _, args = spec.partition(":")
+    params: dict[str, str] = {}
+    if args:
+        for part in args.split(","):
+            key, eq, value = part.partition("=")
+            if not eq or not key:
+                raise PerturbationError(f"{spec!r}: parameters must look like key=value, got {part!r}")
+            params[key.strip()] = value.strip()
+    path = _preset_path(name, directory)
+    if path is not None:
+        preset = load_preset(path)
+        if not params:
+            return preset.perturbations
+        if len(preset.perturbations) != 1:
+            raise PerturbationError(f"{spec!r}: preset {name} has {len(preset.perturbations)} perturbations; pass parameters to a kind instead")
+        base = preset.perturbations[0]
+        return (_build(base.kind, {**base.params(), **params}, spec),)
+    if name in KINDS:
+        return (_build(name, params, spec),)
+    names = {p.stem for d in preset_dirs(directory) for p in d.glob("*.toml")}
+    valid = sorted(names | set(KINDS))
+    raise PerturbationError(f"unknown perturbation {name!r}; valid presets and kinds: {', '.join(valid)}")
+
+
+def parse_sweep(sweep: str) -> tuple[str, str, list[float]]:
+    """`NAME:param=v1,v2,...` or `NAME:param=a,b,...,z` (arithmetic) -> (name, param, values)."""
+    name, _, rest = sweep.partition(":")
+    param, eq, values = rest.partition("=")
+    if not name or not param or not eq or not values:
+        raise PerturbationError(f"sweep {sweep!r} must look like NAME:param=v1,v2,... or NAME:param=a,b,...,z")
+    parts = [v.strip() for v in values.split(",")]
+    arithmetic = "..." in parts
+    if arithmetic and (len(parts) != 4 or parts[2] != "..."):
+        raise PerturbationError(f"sweep {sweep!r}: an arithmetic sweep is a,b,...,z")
+    try:
+        nums = [float(v) for v in parts if v != "..."]
+    except ValueError:
+        raise PerturbationError(f"sweep {sweep!r}: values must be numbers") from None
+    if not arithmetic:
+        return name, param.strip(), nums
+    a, b, z = nums
+    step = b - a
+    if step == 0 or (z - a) / step < 0:
+        raise PerturbationError(f"sweep {sweep!r}: a,b,...,z needs b != a and z beyond a in the direction of b")
+    n = int(math.floor((z - a) / step + 1e-9)) + 1
+    vals = [round(a + i * step, 12) for i in range(n)]
+    return name, param.strip(), vals

@@ -1,0 +1,125 @@
+"""Resolving a POLICY argument to something that acts on a batch of observations.
+
+POLICY is `scripted`, `random`, a name in `policies/`, or a path to a saved SB3 policy (a
+folder with `model.zip` and `vecnormalize.pkl`, or a `.zip` file).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+BUILTIN = ("scripted", "random")
+POLICIES_DIR = Path("policies")
+PACKAGE_POLICIES_DIR = Path(__file__).resolve().parent.parent / "policies"
+
+
+class PolicyError(ValueError):
+    """An unknown or unreadable policy; the message says what is valid."""
+
+
+@dataclass(frozen=True)
+class PolicyRef:
+    name: str  # key in the results store
+    kind: str  # "scripted", "random" or "sb3"
+    model_path: Path | None = None
+    norm_path: Path | None = None
+    sha256: str = ""
+    n_stack: int = 8
+
+
+def _available(dirs: list[Path]) -> list[str]:
+    names = set()
+    for d in dirs:
+        if d.is_dir():
+            names |= {p.name for p in d.iterdir() if (p / "model.zip").exists()}
+    return sorted(names)
+
+
+def _hash(paths: list[Path]) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def resolve(policy: str) -> PolicyRef:
+    """Find POLICY; raise PolicyError naming the valid choices."""
+    if policy in BUILTIN:
+        return PolicyRef(policy, policy)
+    dirs = [POLICIES_DIR, PACKAGE_POLICIES_DIR]
+    path = Path(policy)
+    if not path.exists():
+        for d in dirs:
+            if (d / policy / "model.zip").exists():
+                path = d / policy
+                break
+        else:
+            valid = ", ".join([*BUILTIN, *_available(dirs)])
+            raise PolicyError(f"unknown policy {policy!r}; valid: {valid}, or a path to a saved SB3 policy")
+    if path.is_dir():
+        model, norm, name = path / "model.zip", path / "vecnormalize.pkl", path.name
+        if not model.exists():
+            raise PolicyError(f"{path} holds no model.zip; a policy folder has model.zip and vecnormalize.pkl")
+    else:
+        model, norm, name = path, path.with_name("vecnormalize.pkl"), path.stem
+    if not zipfile.is_zipfile(model):
+        raise PolicyError(f"{model} is not a saved SB3 policy (not a zip archive)")
+    n_stack = 8
+    config = model.parent / "config.json"
+    if config.exists():
+        n_stack = int(json.loads(config.read_text())["config"].get("n_stack", 8))
+    files = [model] + ([norm] if norm.exists() else [])
+    return PolicyRef(name, "sb3", model, norm if norm.exists() else None, _hash(files), n_stack)
+
+
+class BatchActor:
+    """Acts for a batch of env slots: `reset(slot, episode_seed)` then `act(slots, obs) -> actions`."""
+
+    def __init__(self, ref: PolicyRef):
+        self.ref = ref
+        self._ctrl: dict[int, object] = {}
+        if ref.kind == "sb3":
+            import torch
+            from stable_baselines3 import PPO
+
+            torch.set_num_threads(1)
+            try:
+                self.model = PPO.load(ref.model_path, device="cpu")
+            except Exception as exc:  # SB3 raises many kinds on a damaged archive
+                raise PolicyError(f"cannot load policy {ref.model_path}: {type(exc).__name__}: {exc}") from None
+            self.norm = None
+            if ref.norm_path is not None:
+                try:
+                    with open(ref.norm_path, "rb") as f:
+                        self.norm = pickle.load(f)
+                except Exception as exc:
+                    raise PolicyError(f"cannot read normalization statistics {ref.norm_path}: {exc}") from None
+                self.norm.training = False  # frozen statistics at evaluation
+        elif ref.kind == "scripted":
+            from cranebench.model import load_model
+
+            self._nominal = load_model()  # the controller knows the nominal model only
+
+    def reset(self, slot: int, episode_seed: int) -> None:
+        from cranebench.controllers import RandomController, ScriptedController
+
+        if self.ref.kind == "scripted":
+            ctrl = self._ctrl.get(slot) or ScriptedController(self._nominal)
+            ctrl.reset()
+            self._ctrl[slot] = ctrl
+        elif self.ref.kind == "random":
+            self._ctrl[slot] = RandomController(seed=episode_seed)
+
+    def act(self, slots: list[int], obs: np.ndarray) -> np.ndarray:
+        if self.ref.kind == "sb3":
+            x = self.norm.normalize_obs(obs) if self.norm is not None else obs
+            actions, _ = self.model.predict(x, deterministic=True)  # one batched forward
+            return np.asarray(actions, dtype=np.float64)
+        return np.stack([self._ctrl[s].predict(o) for s, o in zip(slots, obs)])

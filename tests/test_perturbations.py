@@ -1,0 +1,157 @@
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from cranebench.env import FRAME_SIZE, OBS_LOG_POS, OBS_LOG_QUAT, CraneGraspEnv
+from cranebench.model import crane_mass_kg
+from cranebench.perturbations import (KINDS, Mass, PerturbationError, Slope, parse_spec, parse_sweep,
+                                      presets)
+
+
+def _yaw(q):
+    return 2 * math.atan2(q[3], q[0])
+
+
+def test_paper_presets_exist():
+    names = set(presets())
+    assert {"nominal", "dynamic-vehicle", "slope", "position-noise-1r", "position-noise-2r",
+            "orientation-noise", "mass"} <= names
+    assert parse_spec("nominal") == ()
+
+
+@pytest.mark.parametrize("grade,heading", [(0.176, 0.0), (0.3, 90.0), (0.1, -45.0)])
+def test_slope_tilts_gravity_by_the_grade(grade, heading):
+    env = CraneGraspEnv(perturbations=parse_spec(f"slope:grade={grade},heading_deg={heading}"))
+    g = env.model.opt.gravity
+    along = np.hypot(g[0], g[1])
+    assert along / abs(g[2]) == pytest.approx(grade, rel=1e-9)
+    assert np.linalg.norm(g) == pytest.approx(9.81, rel=1e-9)
+    downhill = -np.array([math.cos(math.radians(heading)), math.sin(math.radians(heading))])
+    np.testing.assert_allclose(g[:2] / along, downhill, atol=1e-12)
+
+
+def test_apply_and_restore_leave_the_model_as_it_was():
+    env = CraneGraspEnv()
+    g0 = env.model.opt.gravity.copy()
+    m0, i0 = env.model.body_mass.copy(), env.model.body_inertia.copy()
+    for p in (Slope(grade=0.2), Mass(scale=1.3)):
+        p.apply(env)
+        p.restore(env)
+    np.testing.assert_array_equal(env.model.opt.gravity, g0)
+    np.testing.assert_array_equal(env.model.body_mass, m0)
+    np.testing.assert_array_equal(env.model.body_inertia, i0)
+
+
+def test_mass_scales_crane_mass_and_inertia():
+    nominal = CraneGraspEnv()
+    heavy = CraneGraspEnv(perturbations=parse_spec("mass"))
+    assert crane_mass_kg(heavy.model) == pytest.approx(1.05 * crane_mass_kg(nominal.model))
+    boom = nominal.model.body("inner_boom").id
+    np.testing.assert_allclose(heavy.model.body_inertia[boom], 1.05 * nominal.model.body_inertia[boom])
+    # The vehicle and the log are not crane bodies.
+    assert heavy.model.body("log").mass[0] == nominal.model.body("log").mass[0]
+    assert heavy.model.body("vehicle").mass[0] == nominal.model.body("vehicle").mass[0]
+
+
+@pytest.mark.parametrize("preset,radius", [("position-noise-1r", 0.08), ("position-noise-2r", 0.16)])
+def test_position_noise_lies_on_the_sphere(preset, radius):
+    env = CraneGraspEnv(perturbations=parse_spec(preset))
+    offsets = []
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        for _ in range(3):
+            true = env.data.body("log").xpos
+            seen = obs[-FRAME_SIZE:][OBS_LOG_POS]
+            offset = seen - true
+            assert np.linalg.norm(offset) == pytest.approx(radius, abs=1e-6)
+            obs, *_ = env.step(np.zeros(6))
+        offsets.append(offset)
+    # One direction per episode, a different one for another episode.
+    assert not np.allclose(offsets[0], offsets[1])
+    per_step = CraneGraspEnv(perturbations=parse_spec(f"position-noise:radius_m={radius},per_step=true"))
+    obs, _ = per_step.reset(seed=0)
+    a = obs[-FRAME_SIZE:][OBS_LOG_POS] - per_step.data.body("log").xpos
+    obs, *_ = per_step.step(np.zeros(6))
+    b = obs[-FRAME_SIZE:][OBS_LOG_POS] - per_step.data.body("log").xpos
+    assert np.linalg.norm(b) == pytest.approx(radius, abs=1e-6) and not np.allclose(a, b)
+
+
+def test_orientation_noise_is_ten_degrees_either_way():
+    env = CraneGraspEnv(perturbations=parse_spec("orientation-noise"))
+    signs = set()
+    for seed in range(12):
+        obs, _ = env.reset(seed=seed)
+        seen = _yaw(obs[-FRAME_SIZE:][OBS_LOG_QUAT])
+        true = _yaw(env.data.body("log").xquat)
+        diff = math.degrees((seen - true + math.pi) % (2 * math.pi) - math.pi)
+        assert abs(diff) == pytest.approx(10.0, abs=1e-3)
+        assert env.perturbation_values["yaw_offset_deg"] == pytest.approx(diff, abs=1e-3)
+        signs.add(np.sign(diff))
+    assert signs == {-1.0, 1.0}
+
+
+def test_dynamic_vehicle_rests_on_tires_and_rocks_when_the_crane_swings():
+    env = CraneGraspEnv(perturbations=parse_spec("dynamic-vehicle"))
+    m, d = env.model, env.data
+    assert m.body_subtreemass[m.body("vehicle").id] == pytest.approx(16_800.0)
+    env.reset(seed=0)
+    assert 0.015 < env.perturbation_values["vehicle_sink_m"] < 0.06  # settled on its tires
+    adr = m.joint("vehicle").qposadr[0]
+    rest = d.qpos[adr:adr + 7].copy()
+    tilt = 0.0
+    for k in range(60):  # slew hard one way, then the other
+        env.step(np.array([1.0 if k < 30 else -1.0, 0, 0, 0, 0, 0]))
+        q = d.qpos[adr + 3:adr + 7]
+        tilt = max(tilt, 2 * math.acos(min(1.0, abs(float(np.dot(q, rest[3:]))))))
+    assert tilt > 5e-4  # rad: the machine rocks
+    fixed = CraneGraspEnv()
+    assert fixed.model.nq == m.nq - 7 - 6  # the free joint and six tire joints exist only when perturbed
+
+
+def test_common_random_numbers_across_conditions():
+    nominal = CraneGraspEnv()
+    perturbed = CraneGraspEnv(perturbations=parse_spec("orientation-noise") + parse_spec("position-noise-2r") + parse_spec("mass"))
+    for seed in (3, 11):
+        nominal.reset(seed=seed)
+        perturbed.reset(seed=seed)
+        np.testing.assert_array_equal(nominal.data.body("log").xpos, perturbed.data.body("log").xpos)
+        np.testing.assert_array_equal(nominal.data.qpos, perturbed.data.qpos)
+
+
+def test_composition_applies_each():
+    env = CraneGraspEnv(perturbations=parse_spec("slope") + parse_spec("mass"))
+    assert abs(env.model.opt.gravity[0]) > 1.0
+    assert crane_mass_kg(env.model) == pytest.approx(1.05 * crane_mass_kg(CraneGraspEnv().model))
+
+
+def test_spec_parameters_and_errors(tmp_path):
+    (p,) = parse_spec("slope:grade=0.25")
+    assert p.grade == 0.25 and p.heading_deg == 0.0
+    (p,) = parse_spec("position-noise:radius_m=0.3")
+    assert p.radius_m == 0.3
+    with pytest.raises(PerturbationError, match="unknown perturbation 'slop'; valid presets and kinds: .*slope"):
+        parse_spec("slop")
+    with pytest.raises(PerturbationError, match="has no parameter 'angle'; valid: grade, heading_deg"):
+        parse_spec("slope:angle=3")
+    with pytest.raises(PerturbationError, match="radius_m must be a finite number >= 0, got -0.1"):
+        parse_spec("position-noise:radius_m=-0.1")
+    with pytest.raises(PerturbationError, match="must be a float, got 'steep'"):
+        parse_spec("slope:grade=steep")
+    (tmp_path / "broken.toml").write_text('description = "x"\n[[perturbation]]\nkind = "slope"\ngrade = = 2\n')
+    with pytest.raises(PerturbationError, match=r"broken\.toml: malformed TOML: .*line 4"):
+        parse_spec("broken", directory=tmp_path)
+
+
+def test_sweep_expansion():
+    assert parse_sweep("slope:grade=0,0.05,...,0.3") == ("slope", "grade", [0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3])
+    assert parse_sweep("mass:scale=1,1.1") == ("mass", "scale", [1.0, 1.1])
+    with pytest.raises(PerturbationError, match="must look like NAME:param="):
+        parse_sweep("slope")
+
+
+def test_every_kind_has_a_summary_and_defaults_validate():
+    for kind, cls in KINDS.items():
+        assert cls.summary
+        cls().validate()
