@@ -20,7 +20,7 @@ RATE_LIMIT_FRACTION = 1 / 30  # max change of a target speed per time step (pape
 LOG_RADIUS_M = 0.08  # paper, sec. III-B
 LOG_MASS_KG = 50.0  # paper, sec. III-B
 # Home pose: the boom tip above the middle of the load bunk (paper, sec. III-B; geometry estimate).
-HOME_TIP_M = np.array([-2.7, 0.0, 4.7])
+HOME_TIP_M = np.array([-3.4, 0.0, 4.7])
 HOME_Q4_M = 0.1
 HOME_Q6_M = 0.04
 # Half-widths of the uniform start perturbation of each actuator, q1..q6 (estimate).
@@ -76,7 +76,10 @@ class CraneGraspEnv(gym.Env):
       centred grasp puts it, and `s = 1 - |q4 speed| / q4 limit`; zero while q4 is at a range limit
       or the grapple's yaw is more than 30 deg from the log's;
     - failure terminations (bunk collision, maximum force at a q1-q3 range limit, instability)
-      give the negative of the episode's return so far: the episode's return is zero.
+      end the episode with a return of zero from there on: the failing step earns nothing and
+      forfeits all later shaping and the success reward (`failure_return="forfeit"`, default).
+      With `failure_return="cancel"` the failing step instead cancels the episode's return so far,
+      so the whole episode's return is zero.
 
     ## Energy
     The positive mechanical power `f * v` of each actuator is integrated over every physics
@@ -93,6 +96,7 @@ class CraneGraspEnv(gym.Env):
     | n_stack | number of stacked frames in an observation |
     | render_mode | None or "rgb_array" |
     | perturbations | `cranebench.perturbations.Perturbation`s applied in memory |
+    | failure_return | "forfeit" or "cancel", see Rewards |
     | record_trace | add `info["trace"]`: boom tip (t, x, y, z, vx, vy, vz) at each 20 ms time step |
     """
 
@@ -113,9 +117,13 @@ class CraneGraspEnv(gym.Env):
         xml_path: str | Path = SCENE_XML,
         perturbations: Sequence = (),
         record_trace: bool = False,
+        failure_return: str = "forfeit",
     ):
         if log_length_m <= 2 * LOG_RADIUS_M:
             raise ValueError(f"log_length_m must exceed the log diameter {2 * LOG_RADIUS_M} m, got {log_length_m}")
+        if failure_return not in ("forfeit", "cancel"):
+            raise ValueError(f"failure_return must be 'forfeit' or 'cancel', got {failure_return!r}")
+        self.failure_return = failure_return
         if n_stack < 1:
             raise ValueError(f"n_stack must be at least 1, got {n_stack}")
         if render_mode not in (None, "rgb_array"):
@@ -357,7 +365,7 @@ class CraneGraspEnv(gym.Env):
             if self.energy:
                 reward /= 1.0 + self.energy_q1_q4_J / self.energy_scale_J
         elif reason in ("bunk_collision", "limit_force", "unstable"):
-            reward = -self._return
+            reward = -self._return if self.failure_return == "cancel" else 0.0
         else:
             reward = self._shaping()
         self._return += reward

@@ -25,7 +25,7 @@ LOG_FILE = "train_log.csv"
 META_FILE = "metadata.json"
 STATE_FILE = "checkpoint.json"
 LOG_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_return", "lesson",
-               "plane_height_m", "mean_energy_J")
+               "plane_height_m", "mean_energy_J", "limit_force_rate", "bunk_collision_rate", "timeout_rate")
 
 
 @dataclass(frozen=True)
@@ -114,6 +114,7 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
             self.plane = state["plane_heights"]
             self.window = deque(maxlen=config.advance_window)
             self.recent = deque(maxlen=100)
+            self.reasons = deque(maxlen=100)
             self.returns = deque(maxlen=100)
             self.energies = deque(maxlen=100)
             self.episodes = state["episodes"]
@@ -144,6 +145,7 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
                 self.episodes += 1
                 ok = bool(info.get("success", False))
                 self.recent.append(ok)
+                self.reasons.append(info.get("termination", ""))
                 if "episode" in info:
                     self.returns.append(info["episode"]["r"])
                 if ok:
@@ -172,12 +174,16 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
                 csv.writer(f).writerow([row["steps"], f"{row['wall_time_s']:.1f}", row["episodes"],
                                         f"{row['success_rate']:.4f}", f"{row['mean_return']:.4f}",
                                         row["lesson"], f"{self.plane[self.lesson]:.2f}",
-                                        f"{row['mean_energy_J']:.1f}"])
+                                        f"{row['mean_energy_J']:.1f}",
+                                        *(f"{self._rate_of(r):.4f}" for r in ("limit_force", "bunk_collision", "timeout"))])
             self.progress.update(self.task, completed=self.num_timesteps, rate=rate, lesson=self.lesson,
                                  success=row["success_rate"])
             if not sys.stdout.isatty():
                 print(f"steps {self.num_timesteps} rate {rate:.0f}/s lesson {self.lesson} "
                       f"success {row['success_rate']:.2f} return {row['mean_return']:.2f}", flush=True)
+
+        def _rate_of(self, reason: str) -> float:
+            return float(np.mean([r == reason for r in self.reasons])) if self.reasons else 0.0
 
         def _on_training_end(self) -> None:
             self.progress.stop()

@@ -68,7 +68,7 @@ def test_start_state(env):
         assert z == pytest.approx(0.08, abs=0.01)
     # The grapple starts above the load bunk.
     tip = info["boom_tip_pos_m"]
-    assert -4.4 < tip[0] < -1.0 and abs(tip[1]) < 0.3
+    assert -5.6 < tip[0] < -1.2 and abs(tip[1]) < 0.3
 
 
 def test_rate_limit(env):
@@ -160,16 +160,22 @@ def test_timeout_after_2000_time_steps(env):
     assert info["cycle_time_s"] == pytest.approx(40.0)
 
 
-def test_limit_force_termination_has_zero_return(env):
+@pytest.mark.parametrize("mode", ["forfeit", "cancel"])
+def test_limit_force_termination_has_zero_return(mode):
+    env = CraneGraspEnv(failure_return=mode)
     env.reset(seed=2)
-    total = 0.0
+    total, last = 0.0, None
     for _ in range(400):
         _, r, term, trunc, info = env.step(np.array([0, 0, 1.0, 0, 0, 0]))  # drive q3 into its limit
         total += r
+        last = r
         if term or trunc:
             break
     assert term and info["termination"] == "limit_force"
-    assert total == pytest.approx(0.0, abs=1e-9)
+    if mode == "cancel":
+        assert total == pytest.approx(0.0, abs=1e-9)  # the whole episode's return is zero
+    else:
+        assert last == 0.0 and total > 0.0  # the return from the failure on is zero
 
 
 def test_bunk_collision_termination(env):
@@ -181,7 +187,7 @@ def test_bunk_collision_termination(env):
         if term or trunc:
             break
     assert term and info["termination"] == "bunk_collision"
-    assert total == pytest.approx(0.0, abs=1e-9)
+    assert r == 0.0
 
 
 def test_lessons():

@@ -47,25 +47,25 @@
       <inertial pos="0.2 0 1.0" mass="14816" diaginertia="12000 60000 65000"/>
       <geom name="front_frame" class="vehicle_col" type="box" pos="2.4 0 1.1" size="1.6 1.0 0.5"/>
       <geom name="cab" class="vehicle_col" type="box" pos="2.9 0 2.15" size="0.8 0.8 0.55" rgba="0.2 0.35 0.2 0.8"/>
-      <geom name="rear_frame" class="vehicle_col" type="box" pos="-2.4 0 1.25" size="2.6 0.7 0.25"/>
+      <geom name="rear_frame" class="vehicle_col" type="box" pos="-2.8 0 1.25" size="3.0 0.7 0.25"/>
       <geom name="wheel_front_left" class="vehicle_col" type="cylinder" pos="2.9 1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
       <geom name="wheel_front_right" class="vehicle_col" type="cylinder" pos="2.9 -1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
-      <geom name="wheel_mid_left" class="vehicle_col" type="cylinder" pos="-1.6 1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
-      <geom name="wheel_mid_right" class="vehicle_col" type="cylinder" pos="-1.6 -1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
-      <geom name="wheel_rear_left" class="vehicle_col" type="cylinder" pos="-3.6 1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
-      <geom name="wheel_rear_right" class="vehicle_col" type="cylinder" pos="-3.6 -1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
+      <geom name="wheel_mid_left" class="vehicle_col" type="cylinder" pos="-2.2 1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
+      <geom name="wheel_mid_right" class="vehicle_col" type="cylinder" pos="-2.2 -1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
+      <geom name="wheel_rear_left" class="vehicle_col" type="cylinder" pos="-4.6 1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
+      <geom name="wheel_rear_right" class="vehicle_col" type="cylinder" pos="-4.6 -1.3 0.65" size="0.65 0.3" euler="1.5708 0 0" rgba="0.1 0.1 0.1 1"/>
       <!-- Load bunk: floor, three bolsters with stakes, and a headboard. -->
-      <geom name="bunk_floor" class="bunk_col" type="box" pos="-2.7 0 1.55" size="1.9 1.1 0.05"/>
-      <geom name="bunk_bolster_front" class="bunk_col" type="box" pos="-1.1 0 1.65" size="0.08 1.3 0.08"/>
-      <geom name="bunk_bolster_mid" class="bunk_col" type="box" pos="-2.7 0 1.65" size="0.08 1.3 0.08"/>
-      <geom name="bunk_bolster_rear" class="bunk_col" type="box" pos="-4.3 0 1.65" size="0.08 1.3 0.08"/>
-      <geom name="bunk_stake_front_left" class="bunk_col" type="box" pos="-1.1 1.25 2.35" size="0.06 0.06 0.7"/>
-      <geom name="bunk_stake_front_right" class="bunk_col" type="box" pos="-1.1 -1.25 2.35" size="0.06 0.06 0.7"/>
-      <geom name="bunk_stake_mid_left" class="bunk_col" type="box" pos="-2.7 1.25 2.35" size="0.06 0.06 0.7"/>
-      <geom name="bunk_stake_mid_right" class="bunk_col" type="box" pos="-2.7 -1.25 2.35" size="0.06 0.06 0.7"/>
-      <geom name="bunk_stake_rear_left" class="bunk_col" type="box" pos="-4.3 1.25 2.35" size="0.06 0.06 0.7"/>
-      <geom name="bunk_stake_rear_right" class="bunk_col" type="box" pos="-4.3 -1.25 2.35" size="0.06 0.06 0.7"/>
-      <geom name="bunk_headboard" class="bunk_col" type="box" pos="-0.7 0 2.2" size="0.05 1.2 0.6"/>
+      <geom name="bunk_floor" class="bunk_col" type="box" pos="-3.4 0 1.55" size="2.2 1.1 0.05"/>
+      <geom name="bunk_bolster_front" class="bunk_col" type="box" pos="-1.4 0 1.65" size="0.08 1.3 0.08"/>
+      <geom name="bunk_bolster_mid" class="bunk_col" type="box" pos="-3.4 0 1.65" size="0.08 1.3 0.08"/>
+      <geom name="bunk_bolster_rear" class="bunk_col" type="box" pos="-5.4 0 1.65" size="0.08 1.3 0.08"/>
+      <geom name="bunk_stake_front_left" class="bunk_col" type="box" pos="-1.4 1.25 2.35" size="0.06 0.06 0.7"/>
+      <geom name="bunk_stake_front_right" class="bunk_col" type="box" pos="-1.4 -1.25 2.35" size="0.06 0.06 0.7"/>
+      <geom name="bunk_stake_mid_left" class="bunk_col" type="box" pos="-3.4 1.25 2.35" size="0.06 0.06 0.7"/>
+      <geom name="bunk_stake_mid_right" class="bunk_col" type="box" pos="-3.4 -1.25 2.35" size="0.06 0.06 0.7"/>
+      <geom name="bunk_stake_rear_left" class="bunk_col" type="box" pos="-5.4 1.25 2.35" size="0.06 0.06 0.7"/>
+      <geom name="bunk_stake_rear_right" class="bunk_col" type="box" pos="-5.4 -1.25 2.35" size="0.06 0.06 0.7"/>
+      <geom name="bunk_headboard" class="bunk_col" type="box" pos="-0.9 0 2.2" size="0.05 1.2 0.6"/>
 
       <!-- Crane, mounted facing the bunk. q1 = 0 points the booms along -x. -->
       <body name="pillar" pos="0.2 0 1.5" euler="0 0 3.14159265">
