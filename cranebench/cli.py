@@ -43,7 +43,7 @@ def demo(
 def train(
     energy: Annotated[bool, typer.Option("--energy", help="Scale the success reward inversely with q1-q4 energy.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of the run.")] = 0,
-    steps: Annotated[int, typer.Option(help="Total agent steps.")] = 5_000_000,
+    steps: Annotated[Optional[int], typer.Option(help="Total agent steps [default: 5,000,000, or the resumed run's].")] = None,
     envs: Annotated[int, typer.Option(help="Parallel environments.")] = 8,
     name: Annotated[Optional[str], typer.Option(help="Folder under --policies-dir (default: A, or E with --energy).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in policies/NAME from its checkpoint.")] = False,
@@ -51,11 +51,18 @@ def train(
     policies_dir: Annotated[Path, typer.Option(help="Where policies are written.")] = Path("policies"),
 ) -> None:
     """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D)."""
-    from cranebench.training import TrainConfig, train as run_training
+    import dataclasses
 
-    config = TrainConfig(name=name or ("E" if energy else "A"), energy=energy, seed=seed, steps=steps,
-                         n_envs=envs, vec_env=vec_env)
+    from cranebench.training import TrainConfig, saved_config, train as run_training
+
+    run_name = name or ("E" if energy else "A")
     try:
+        if resume:
+            config = saved_config(policies_dir / run_name)
+            config = dataclasses.replace(config, steps=steps if steps is not None else config.steps)
+        else:
+            config = TrainConfig(name=run_name, energy=energy, seed=seed, steps=steps if steps is not None else 5_000_000,
+                                 n_envs=envs, vec_env=vec_env)
         config.validate()
         out = run_training(config, policies_dir=policies_dir, resume=resume, command=_command_line())
     except (ValueError, FileExistsError, FileNotFoundError) as exc:

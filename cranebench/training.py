@@ -223,9 +223,23 @@ def linear_schedule(initial: float):
     return lambda progress_remaining: progress_remaining * initial
 
 
+def saved_config(run_dir: Path) -> TrainConfig:
+    """The configuration a run in `run_dir` was started with."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"no training run to resume in {run_dir} (no {CONFIG_FILE})")
+    raw = json.loads(path.read_text())["config"]
+    raw["net_arch"] = tuple(raw["net_arch"])
+    return TrainConfig(**raw)
+
+
 def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool = False,
           command: str | None = None) -> Path:
-    """Train (or resume) a policy into `policies_dir / config.name` and return that folder."""
+    """Train (or resume) a policy into `policies_dir / config.name` and return that folder.
+
+    With `resume`, the run continues from its checkpoint with its saved settings; only
+    `config.steps` (the total) is taken from `config`.
+    """
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
@@ -237,9 +251,7 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
     if resume:
         if not (run_dir / STATE_FILE).exists():
             raise FileNotFoundError(f"no checkpoint to resume in {run_dir}")
-        saved = TrainConfig(**{k: tuple(v) if k == "net_arch" else v
-                               for k, v in json.loads((run_dir / CONFIG_FILE).read_text())["config"].items()})
-        config = dataclasses.replace(saved, steps=max(config.steps, saved.steps)) if config.steps != saved.steps else saved
+        config = dataclasses.replace(saved_config(run_dir), steps=config.steps)
         state = json.loads((run_dir / STATE_FILE).read_text())
     else:
         if (run_dir / MODEL_FILE).exists():

@@ -1,0 +1,76 @@
+import csv
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from cranebench.env import CraneGraspEnv
+from cranebench.policies import BatchActor, resolve
+from cranebench.training import TrainConfig, make_vec_env, train
+
+TINY = dict(n_envs=2, n_steps=64, batch_size=64, n_epochs=1, vec_env="dummy", net_arch=(32, 32),
+            checkpoint_every=128)
+
+
+def _log(run_dir):
+    with open(run_dir / "train_log.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_curriculum_advances_when_success_is_forced(tmp_path, monkeypatch):
+    monkeypatch.setattr(CraneGraspEnv, "is_success", lambda self: True)  # every episode succeeds at once
+    run = train(TrainConfig(name="forced", steps=256, advance_window=4, **TINY), policies_dir=tmp_path)
+    state = json.loads((run / "checkpoint.json").read_text())
+    # One-step episodes: 128 episodes in 256 steps, a lesson per 4 of them.
+    assert state["lesson"] >= 10
+    lessons = [int(r["lesson"]) for r in _log(run)]
+    assert lessons == sorted(lessons) and lessons[-1] == state["lesson"]
+    heights = [float(r["plane_height_m"]) for r in _log(run)]
+    assert heights[-1] < heights[0]
+
+
+def test_no_advance_without_success(tmp_path, monkeypatch):
+    monkeypatch.setattr(CraneGraspEnv, "is_success", lambda self: False)
+    run = train(TrainConfig(name="never", steps=256, advance_window=2, **TINY), policies_dir=tmp_path)
+    assert json.loads((run / "checkpoint.json").read_text())["lesson"] == 0
+
+
+def test_checkpoint_and_resume_continue_steps_and_normalization(tmp_path):
+    config = TrainConfig(name="r", steps=256, **TINY)
+    run = train(config, policies_dir=tmp_path)
+    with open(run / "vecnormalize.pkl", "rb") as f:
+        first = pickle.load(f).obs_rms
+    meta = json.loads((run / "metadata.json").read_text())
+    assert meta["steps"] == 256 and meta["finished"]
+    with pytest.raises(FileExistsError, match="already holds a policy"):
+        train(config, policies_dir=tmp_path)
+    train(TrainConfig(name="r", steps=512, **TINY), policies_dir=tmp_path, resume=True)
+    with open(run / "vecnormalize.pkl", "rb") as f:
+        second = pickle.load(f).obs_rms
+    assert json.loads((run / "metadata.json").read_text())["steps"] == 512
+    # The statistics carried on: the count kept growing from the checkpoint's, not from zero.
+    assert second.count == pytest.approx(first.count + 256, abs=2)
+    steps = [int(r["steps"]) for r in _log(run)]
+    assert steps == sorted(steps) and steps[-1] == 512
+    assert json.loads((run / "config.json").read_text())["config"]["steps"] == 512
+
+
+def test_energy_switch_reaches_the_envs():
+    for energy in (False, True):
+        venv = make_vec_env(TrainConfig(energy=energy, **TINY), lesson=0)
+        assert venv.get_attr("energy") == [energy] * 2
+        assert venv.get_attr("log_length_m") == [1.5] * 2
+        venv.close()
+
+
+def test_saved_policy_loads_and_acts_deterministically(tmp_path):
+    run = train(TrainConfig(name="d", steps=128, **TINY), policies_dir=tmp_path)
+    ref = resolve(str(run))
+    assert ref.kind == "sb3" and len(ref.sha256) == 64 and ref.n_stack == 8
+    actor = BatchActor(ref)
+    env = CraneGraspEnv()
+    obs = np.stack([env.reset(seed=s)[0] for s in range(3)])
+    a, b = actor.act([0, 1, 2], obs), actor.act([0, 1, 2], obs)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (3, 6) and np.all(np.abs(a) <= 1.0)
