@@ -22,7 +22,8 @@ LOG_MASS_KG = 50.0  # paper, sec. III-B
 # Home pose: the boom tip above the middle of the load bunk (paper, sec. III-B; geometry estimate).
 HOME_TIP_M = np.array([-3.4, 0.0, 4.7])
 HOME_Q4_M = 0.1
-HOME_Q6_M = 0.04
+HOME_Q6_M = 0.12  # claws half open, as an operator carries the grapple
+START_BELOW_GRASP_M = 0.10  # lesson 0: log centre this far below the start grapple's grasp centre
 # Half-widths of the uniform start perturbation of each actuator, q1..q6 (estimate).
 START_JITTER = np.array([0.05, 0.02, 0.02, 0.05, 0.1, 0.02])
 # Success predicate (see `CraneGraspEnv.is_success`).
@@ -255,18 +256,12 @@ class CraneGraspEnv(gym.Env):
     def _build_lessons(self) -> tuple[Lesson, ...]:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        q = self.home_q.copy()
-        q[5] = 0.0
-        self.kinematics.set_pose(d, q)
+        self.kinematics.set_pose(d, self.home_q)
         mujoco.mj_kinematics(m, d)
-        claw = self._is_claw_r | self._is_claw_l
-        lowest = np.inf
-        for g in np.flatnonzero(claw):
-            axis = d.geom_xmat[g].reshape(3, 3)[:, 2]
-            half = m.geom_size[g, 1] if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.0
-            lowest = min(lowest, d.geom_xpos[g, 2] - abs(axis[2]) * half - m.geom_size[g, 0])
-        start_plane = round(lowest - 2 * LOG_RADIUS_M - 0.05, 2)
         centre = d.site("grapple_center").xpos
+        # Lesson 0's log lies between the start grapple's open claws, just below their grasp
+        # centre: closing and lifting grasps it (the curriculum's first step, paper sec. III-D).
+        start_plane = round(float(centre[2]) - LOG_RADIUS_M - START_BELOW_GRASP_M, 2)
         g_yaw = float(np.arctan2(d.xmat[self._grapple_body][3], d.xmat[self._grapple_body][0]))
         g_yaw = (g_yaw + np.pi / 2) % np.pi - np.pi / 2
         return build_lessons((float(centre[0]), float(centre[1])), g_yaw, start_plane)
