@@ -15,7 +15,7 @@ import numpy as np
 
 from cranebench.controllers import ScriptedController
 from cranebench.env import CraneGraspEnv
-from cranebench.evaluation import EvalConfig, episode_seed, evaluate
+from cranebench.evaluation import EvalConfig, episode_seed, run_evaluation
 
 
 def env_only(episodes: int, seed: int) -> tuple[float, float]:
@@ -57,7 +57,7 @@ def main() -> None:
             config = EvalConfig(policy=args.policy, episodes=args.episodes, seed=0, workers=workers,
                                 batch=8, trajectories=0, results_dir=tmp)
             t0 = time.perf_counter()
-            frame = evaluate(config)
+            frame = run_evaluation(config)
             wall = time.perf_counter() - t0
         rates[workers] = args.episodes / wall
         print(f"cranebench eval {args.policy}, {workers} worker(s): {rates[workers]:6.2f} episodes/s "

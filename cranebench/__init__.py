@@ -13,3 +13,12 @@ ENV_ID = "cranebench/CraneGrasp-v0"
 
 if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="cranebench.env:CraneGraspEnv")
+
+
+def __getattr__(name: str):
+    # The notebook API, imported on first use so that registering the env stays light.
+    if name == "evaluate":
+        from cranebench.evaluation import evaluate
+
+        return evaluate
+    raise AttributeError(f"module 'cranebench' has no attribute {name!r}")

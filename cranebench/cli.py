@@ -86,7 +86,7 @@ def eval_(
     results: Annotated[Path, typer.Option(help="Results store.")] = Path("results"),
 ) -> None:
     """Evaluate POLICY over many seeded episodes under a perturbation and keep every episode's record."""
-    from cranebench.evaluation import EvalConfig, EvaluationError, evaluate
+    from cranebench.evaluation import EvalConfig, EvaluationError
     from cranebench.perturbations import PerturbationError, parse_spec, parse_sweep
     from cranebench.policies import PolicyError, resolve
 
@@ -117,7 +117,7 @@ def eval_(
 def _run_eval(config):
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from cranebench.evaluation import evaluate
+    from cranebench.evaluation import run_evaluation
 
     label = " + ".join(config.perturb) or "nominal"
     with Progress(TextColumn(f"[bold]{config.policy}[/] {label}"), BarColumn(),
@@ -133,7 +133,7 @@ def _run_eval(config):
             bar.update(task, completed=done, rate=successes / done if done else 0.0,
                        eps=new / elapsed if elapsed > 0 else 0.0)
 
-        return evaluate(config, progress=update, command=_command_line())
+        return run_evaluation(config, progress=update, command=_command_line())
 
 
 def _print_summary(config, frame) -> None:

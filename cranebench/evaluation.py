@@ -185,7 +185,7 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def evaluate(config: EvalConfig, progress=None, command: str | None = None) -> pd.DataFrame:
+def run_evaluation(config: EvalConfig, progress=None, command: str | None = None) -> pd.DataFrame:
     """Run (or finish) an evaluation and return its per-episode records, sorted by episode.
 
     `progress`, if given, is called as progress(done, total, successes, elapsed_s) after each
@@ -277,6 +277,19 @@ def evaluate(config: EvalConfig, progress=None, command: str | None = None) -> p
     frame.attrs["summary"] = summary
     frame.attrs["dir"] = str(out_dir)
     return frame
+
+
+def evaluate(policy: str, perturb: str | tuple[str, ...] | list[str] = (), episodes: int = 1000, seed: int = 0,
+             workers: int = 1, batch: int = 8, trajectories: int = 5,
+             results_dir: str | Path = RESULTS_DIR) -> pd.DataFrame:
+    """Evaluate `policy` under `perturb` (spec strings, composed) and return the episode records.
+
+    The notebook face of `cranebench eval`: same store, same resumption, same records.
+    `frame.attrs["summary"]` holds the summary and `frame.attrs["dir"]` the results folder.
+    """
+    specs = (perturb,) if isinstance(perturb, str) else tuple(perturb)
+    return run_evaluation(EvalConfig(policy=policy, perturb=specs, episodes=episodes, seed=seed, workers=workers,
+                                     batch=batch, trajectories=trajectories, results_dir=str(results_dir)))
 
 
 def summarize(frame: pd.DataFrame) -> dict:

@@ -11,14 +11,14 @@ import pytest
 from typer.testing import CliRunner
 
 from cranebench.cli import app
-from cranebench.evaluation import EvalConfig, evaluate
+from cranebench.evaluation import EvalConfig, run_evaluation
 
 runner = CliRunner()
 
 
 def _eval(tmp_path, name, **kw):
     config = EvalConfig(policy=kw.pop("policy", "scripted"), results_dir=str(tmp_path / name), **kw)
-    return evaluate(config)
+    return run_evaluation(config)
 
 
 def test_records_are_complete_and_summarized(tmp_path):
@@ -120,3 +120,12 @@ def test_existing_results_are_kept_when_the_policy_changes(tmp_path):
     result = runner.invoke(app, ["eval", "scripted", "--episodes", "2", "--results", str(tmp_path / "h")])
     assert result.exit_code == 2 and "holds results with a different policy_sha256" in " ".join(result.output.split())
     assert len((Path(out.attrs["dir"]) / "episodes.jsonl").read_text().splitlines()) == 2
+
+
+def test_python_api_matches_the_store(tmp_path):
+    import cranebench
+
+    frame = cranebench.evaluate("random", perturb="mass", episodes=2, results_dir=tmp_path)
+    assert list(frame["episode"]) == [0, 1]
+    assert frame.attrs["summary"]["episodes"] == 2
+    assert (Path(frame.attrs["dir"]) / "episodes.parquet").exists()
