@@ -1,6 +1,10 @@
 """cranebench: sensitivity and robustness benchmarks for learned forestry-crane controllers."""
 
+import os
 from importlib.metadata import PackageNotFoundError, version
+
+# Offscreen rendering needs a GL platform chosen before mujoco is imported; EGL works headless.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 

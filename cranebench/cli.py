@@ -185,6 +185,92 @@ def list_perturbations() -> None:
     console.print(kinds)
 
 
+PAPER_PRESETS = ("nominal", "dynamic-vehicle", "slope", "position-noise-1r", "position-noise-2r",
+                 "orientation-noise", "mass")
+
+
+@app.command()
+def report(
+    results: Annotated[Path, typer.Option(help="Results store to report on.")] = Path("results"),
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("reports/latest"),
+    format: Annotated[str, typer.Option("--format", help="md, pdf or both.")] = "both",
+    reference: Annotated[str, typer.Option(help="Policy that energies are relative to.")] = "A",
+    policies_dir: Annotated[Path, typer.Option(help="Where the policies' training logs are.")] = Path("policies"),
+) -> None:
+    """Write report.md, report.pdf and figures/ from the results store and the training logs."""
+    from cranebench.report import ReportError, build_report
+
+    try:
+        written = build_report(results, out, fmt=format, reference=reference, policies_dir=policies_dir)
+    except ReportError as exc:
+        _fail(str(exc))
+    for path in written.values():
+        console.print(f"wrote {path}")
+
+
+@app.command()
+def suite(
+    episodes: Annotated[int, typer.Option(help="Episodes per policy and condition (1000 is paper grade).")] = 100,
+    seed: Annotated[int, typer.Option(help="Base seed, shared by every condition (paired episodes).")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    results: Annotated[Path, typer.Option(help="Results store.")] = Path("results"),
+    out: Annotated[Path, typer.Option(help="Report folder.")] = Path("reports/suite"),
+    policies_dir: Annotated[Path, typer.Option(help="Shipped policies.")] = Path("policies"),
+) -> None:
+    """The whole benchmark: every shipped policy and the scripted baseline under every paper preset, then the report."""
+    from cranebench.evaluation import EvalConfig, EvaluationError
+    from cranebench.perturbations import PerturbationError
+    from cranebench.policies import PolicyError
+    from cranebench.report import ReportError, build_report
+
+    if episodes <= 0:
+        _fail(f"--episodes must be a positive integer, got {episodes}")
+    shipped = sorted(p.name for p in policies_dir.glob("*") if (p / "model.zip").exists()) if policies_dir.is_dir() else []
+    policies = [str(policies_dir / name) for name in shipped] + ["scripted"]
+    try:
+        for policy in policies:
+            for preset in PAPER_PRESETS:
+                config = EvalConfig(policy=policy, perturb=() if preset == "nominal" else (preset,), episodes=episodes,
+                                    seed=seed, workers=workers, results_dir=str(results))
+                frame = _run_eval(config)
+                _print_summary(config, frame)
+        written = build_report(results, out, policies_dir=policies_dir)
+    except (PerturbationError, PolicyError, EvaluationError, ReportError) as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        err.print("interrupted: every finished episode is kept; run the same command to continue")
+        raise typer.Exit(130)
+    for path in written.values():
+        console.print(f"wrote {path}")
+
+
+@app.command()
+def render(
+    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, or a path.")],
+    perturb: Annotated[Optional[list[str]], typer.Option("--perturb", "-p", help="Perturbations, as for eval.")] = None,
+    episodes: Annotated[int, typer.Option(help="Episodes in the clip.")] = 1,
+    seed: Annotated[int, typer.Option(help="Base seed; episode i is seeded from (seed, i) as in eval.")] = 0,
+    out: Annotated[Path, typer.Option(help="Output GIF.")] = Path("render.gif"),
+    fps: Annotated[int, typer.Option(help="Frames per second of the clip (simulation runs at 25 decisions/s).")] = 12,
+    width: Annotated[int, typer.Option(help="Frame width in pixels.")] = 480,
+    height: Annotated[int, typer.Option(help="Frame height in pixels.")] = 360,
+) -> None:
+    """Write a GIF of POLICY's episodes, rendered offscreen."""
+    from cranebench.perturbations import PerturbationError, parse_spec
+    from cranebench.policies import PolicyError
+    from cranebench.render import render_gif
+
+    for name, value in (("episodes", episodes), ("fps", fps), ("width", width), ("height", height)):
+        if value <= 0:
+            _fail(f"--{name} must be a positive integer, got {value}")
+    try:
+        perturbations = tuple(p for spec in (perturb or []) for p in parse_spec(spec))
+        outcomes = render_gif(policy, perturbations, episodes, seed, out, fps, width, height)
+    except (PerturbationError, PolicyError) as exc:
+        _fail(str(exc))
+    console.print(f"wrote {out}: {', '.join(outcomes)}")
+
+
 def main() -> None:
     app()
 

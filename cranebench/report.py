@@ -1,0 +1,482 @@
+"""The report: tables and figures from the results store and the policies' training logs.
+
+Writes `report.md`, `report.pdf` (HTML rendered by weasyprint) and `figures/*.png`. Every number
+comes from the stored records, and section 9 lists the command that produced each evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from cranebench import __version__
+from cranebench.perturbations import presets
+from cranebench.stats import paired_bootstrap_retention, wilson_interval
+
+# The paper's numbers (Andersson et al. 2021, Table I and sec. IV-B), shown beside ours.
+PAPER_PERFORMANCE = {"A": (0.97, 3.6, 1.0, "35e6"), "B": (0.81, 4.6, 0.39, "80e6"),
+                     "C": (0.84, 4.9, 0.22, "80e6"), "D": (0.93, 4.0, 0.32, "80e6")}
+PAPER_RETENTION = {
+    "A": {"dynamic-vehicle": "83%", "slope": "51%", "position-noise-1r": "100%", "position-noise-2r": "97%",
+          "orientation-noise": ">= 97%", "mass": ">= 96%"},
+    "B": {"dynamic-vehicle": "33%", "slope": "25-45%", "position-noise-1r": "100%", "position-noise-2r": ">= 90%",
+          "orientation-noise": "85%", "mass": ">= 96%"},
+    "C": {"dynamic-vehicle": "53%", "slope": "25-45%", "position-noise-1r": ">= 98%", "position-noise-2r": ">= 90%",
+          "orientation-noise": ">= 96%", "mass": ">= 96%"},
+    "D": {"dynamic-vehicle": "42%", "slope": "25-45%", "position-noise-1r": ">= 98%", "position-noise-2r": ">= 90%",
+          "orientation-noise": ">= 96%", "mass": ">= 96%"},
+}
+SEQUENCE_TIMES_S = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0)  # paper Fig. 6
+
+
+class ReportError(ValueError):
+    """The results store is missing, empty or unreadable; the message says what was expected."""
+
+
+@dataclass
+class Evaluation:
+    policy: str
+    condition: str  # the store's key
+    label: str  # preset name when the condition is one, else the key
+    seed: int
+    path: Path
+    manifest: dict
+    records: pd.DataFrame
+
+
+def _preset_labels() -> dict[str, str]:
+    from cranebench.evaluation import condition_key
+
+    return {condition_key(p.perturbations): name for name, p in presets().items()}
+
+
+def load_store(results: Path) -> list[Evaluation]:
+    results = Path(results)
+    if not results.is_dir():
+        raise ReportError(f"results store {results} does not exist; run `cranebench eval` or `cranebench suite` first")
+    labels = _preset_labels()
+    found = []
+    for parquet in sorted(results.glob("*/*/seed*/episodes.parquet")):
+        run = parquet.parent
+        manifest_path = run / "manifest.json"
+        if not manifest_path.exists():
+            continue
+        manifest = json.loads(manifest_path.read_text())
+        condition = run.parent.name
+        found.append(Evaluation(run.parent.parent.name, condition, labels.get(condition, condition),
+                                int(run.name.removeprefix("seed")), run, manifest, pd.read_parquet(parquet)))
+    if not found:
+        raise ReportError(f"results store {results} holds no finished evaluation (no */*/seed*/episodes.parquet)")
+    return found
+
+
+def _pct(x: float) -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"
+
+
+def _ci(lo: float, hi: float) -> str:
+    return "-" if math.isnan(lo) else f"{100 * lo:.1f}-{100 * hi:.1f}%"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _training_meta(policies_dir: Path, name: str) -> dict:
+    path = policies_dir / name / "metadata.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+# -- tables ----------------------------------------------------------------------------------
+def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path) -> tuple[list[str], list[list[str]]]:
+    nominal = {e.policy: e for e in evals if e.condition == "nominal"}
+    ref = nominal.get(reference)
+    ref_energy = float(ref.records.loc[ref.records["success"], "energy_q1_q4_J"].mean()) if ref is not None else math.nan
+    header = ["policy", "episodes", "success", "95% CI", "mean cycle time (s)", f"energy rel. to {reference}",
+              "mean q1-q4 energy (kJ)", "training steps", "paper: success / time / energy / steps"]
+    rows = []
+    for name in sorted(nominal):
+        r = nominal[name].records
+        n, k = len(r), int(r["success"].sum())
+        ok = r[r["success"]]
+        energy = float(ok["energy_q1_q4_J"].mean()) if k else math.nan
+        steps = _training_meta(policies_dir, name).get("steps")
+        paper = PAPER_PERFORMANCE.get(name)
+        rows.append([name, n, _pct(k / n), _ci(*wilson_interval(k, n)),
+                     f"{ok['cycle_time_s'].mean():.2f}" if k else "-",
+                     f"{energy / ref_energy:.2f}" if k and ref_energy == ref_energy else "-",
+                     f"{energy / 1e3:.1f}" if k else "-",
+                     f"{steps:,}" if steps else "-",
+                     " / ".join(str(v) for v in paper) if paper else "-"])
+    return header, rows
+
+
+def sensitivity_rows(evals: list[Evaluation]) -> tuple[list[str], list[list[str]]]:
+    nominal = {(e.policy, e.seed): e for e in evals if e.condition == "nominal"}
+    header = ["policy", "condition", "episodes", "success (95% CI)", "retention (95% CI)", "paper retention"]
+    rows = []
+    for e in sorted(evals, key=lambda e: (e.policy, e.label)):
+        if e.condition == "nominal":
+            continue
+        r = e.records
+        n, k = len(r), int(r["success"].sum())
+        lo, hi = wilson_interval(k, n)
+        ret = "-"
+        base = nominal.get((e.policy, e.seed))
+        if base is not None:
+            pairs = r[["episode", "success"]].merge(base.records[["episode", "success"]], on="episode")
+            p, plo, phi = paired_bootstrap_retention(pairs["success_x"].to_numpy(), pairs["success_y"].to_numpy())
+            ret = f"{_pct(p)} ({_ci(plo, phi)})"
+        rows.append([e.policy, e.label, n, f"{_pct(k / n)} ({_ci(lo, hi)})", ret,
+                     PAPER_RETENTION.get(e.policy, {}).get(e.label, "-")])
+    return header, rows
+
+
+def jerk_rows(evals: list[Evaluation]) -> tuple[list[str], list[list[str]]]:
+    header = ["policy", "cycles", "mean speed (m/s)", "peak speed (m/s)", "RMS acceleration (m/s^2)", "RMS jerk (m/s^3)"]
+    rows = []
+    for e in sorted((e for e in evals if e.condition == "nominal"), key=lambda e: e.policy):
+        stats = [tip_kinematics(t) for t in _trajectories(e)]
+        if not stats:
+            continue
+        rows.append([e.policy, len(stats), f"{np.mean([s['speed'].mean() for s in stats]):.2f}",
+                     f"{max(s['speed'].max() for s in stats):.2f}",
+                     f"{np.mean([np.sqrt(np.mean(s['accel'] ** 2)) for s in stats]):.2f}",
+                     f"{np.mean([np.sqrt(np.mean(s['jerk'] ** 2)) for s in stats]):.1f}"])
+    return header, rows
+
+
+def _trajectories(e: Evaluation) -> list[pd.DataFrame]:
+    return [pd.read_parquet(p) for p in sorted((e.path / "trajectories").glob("episode_*.parquet"))]
+
+
+def tip_kinematics(traj: pd.DataFrame) -> dict[str, np.ndarray]:
+    """Speed, acceleration magnitude and jerk magnitude of the boom tip from its sampled velocity."""
+    t = traj["t_s"].to_numpy()
+    v = traj[["vx_m_s", "vy_m_s", "vz_m_s"]].to_numpy()
+    if len(t) < 3:
+        z = np.zeros(len(t))
+        return {"t": t, "speed": np.linalg.norm(v, axis=1), "accel": z, "jerk": z}
+    a = np.gradient(v, t, axis=0)
+    j = np.gradient(a, t, axis=0)
+    return {"t": t, "speed": np.linalg.norm(v, axis=1), "accel": np.linalg.norm(a, axis=1),
+            "jerk": np.linalg.norm(j, axis=1)}
+
+
+# -- figures ---------------------------------------------------------------------------------
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def fig_energy(evals, path: Path) -> bool:
+    plt = _plt()
+    nominal = [e for e in evals if e.condition == "nominal" and e.records["success"].any()]
+    if not nominal:
+        return False
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    for e in sorted(nominal, key=lambda e: e.policy):
+        energy = e.records.loc[e.records["success"], "energy_q1_q4_J"] / 1e3
+        ax.hist(energy, bins=30, alpha=0.55, label=f"{e.policy} (n={len(energy)})")
+    ax.set_xlabel("q1-q4 energy up to grasp initiation (kJ)")
+    ax.set_ylabel("successful cycles")
+    ax.set_title("Energy of successful cycles, nominal task")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def fig_tip_profiles(evals, path: Path, policies: list[str]) -> bool:
+    plt = _plt()
+    chosen = [e for e in evals if e.condition == "nominal" and e.policy in policies and _trajectories(e)]
+    if not chosen:
+        return False
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for e in chosen:
+        offset = 0.0
+        for k, traj in enumerate(_trajectories(e)[:5]):
+            s = tip_kinematics(traj)
+            ax1.plot(s["t"] + offset, s["speed"], label=e.policy if k == 0 else None,
+                     color=f"C{policies.index(e.policy)}")
+            offset += s["t"][-1] if len(s["t"]) else 0.0
+        s = tip_kinematics(_trajectories(e)[0])
+        ax2.plot(s["t"], s["accel"], label=e.policy, color=f"C{policies.index(e.policy)}")
+    ax1.set_xlabel("time over five consecutive cycles (s)")
+    ax1.set_ylabel("boom-tip speed (m/s)")
+    ax1.legend()
+    ax2.set_xlabel("time in one cycle (s)")
+    ax2.set_ylabel("boom-tip acceleration (m/s^2)")
+    ax2.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def fig_learning(policies_dir: Path, names: list[str], path: Path) -> bool:
+    plt = _plt()
+    logs = {}
+    for name in names:
+        log = policies_dir / name / "train_log.csv"
+        cfg = policies_dir / name / "config.json"
+        if log.exists():
+            group = "energy" if cfg.exists() and json.loads(cfg.read_text())["config"].get("energy") else "no energy"
+            logs.setdefault(group, []).append((name, pd.read_csv(log)))
+    if not logs:
+        return False
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for i, (group, runs) in enumerate(sorted(logs.items())):
+        grid = np.linspace(0, min(r["steps"].max() for _, r in runs), 200)
+        succ = np.array([np.interp(grid, r["steps"], r["success_rate"]) for _, r in runs])
+        plane = np.array([np.interp(grid, r["steps"], r["plane_height_m"]) for _, r in runs])
+        label = f"{group}: {', '.join(n for n, _ in runs)}"
+        ax1.plot(grid, succ.mean(axis=0), color=f"C{i}", label=label)
+        ax2.plot(grid, plane.mean(axis=0), color=f"C{i}", label=label)
+        if len(runs) > 1:
+            ax1.fill_between(grid, succ.min(axis=0), succ.max(axis=0), color=f"C{i}", alpha=0.2)
+            ax2.fill_between(grid, plane.min(axis=0), plane.max(axis=0), color=f"C{i}", alpha=0.2)
+    ax1.set_xlabel("agent steps")
+    ax1.set_ylabel("success rate, last 100 episodes")
+    ax2.set_xlabel("agent steps")
+    ax2.set_ylabel("curriculum plane height (m)")
+    ax1.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def fig_failure_map(evals, path: Path) -> bool:
+    plt = _plt()
+    nominal = sorted((e for e in evals if e.condition == "nominal"), key=lambda e: e.policy)
+    if not nominal:
+        return False
+    fig, axes = plt.subplots(1, len(nominal), figsize=(3.6 * len(nominal), 3.4), squeeze=False)
+    for ax, e in zip(axes[0], nominal):
+        r = e.records
+        for outcome, group in r.groupby("termination"):
+            ax.scatter(group["log_x_m"], group["log_y_m"], s=6, label=f"{outcome} ({len(group)})")
+        ax.set_title(e.policy)
+        ax.set_xlabel("log x (m, vehicle frame)")
+        ax.set_ylabel("log y (m)")
+        ax.set_aspect("equal")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def fig_grasp_posture(evals, path: Path) -> bool:
+    plt = _plt()
+    nominal = sorted((e for e in evals if e.condition == "nominal" and e.records["success"].any()), key=lambda e: e.policy)
+    if not nominal:
+        return False
+    fig, axes = plt.subplots(1, 4, figsize=(12, 3.0))
+    units = {"q1": "rad", "q2": "m", "q3": "m", "q4": "m"}
+    for ax, q in zip(axes, units):
+        for e in nominal:
+            ax.hist(e.records.loc[e.records["success"], f"end_{q}"], bins=25, alpha=0.5, label=e.policy)
+        ax.set_xlabel(f"{q} at grasp ({units[q]})")
+    axes[0].set_ylabel("successful cycles")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def fig_sweeps(evals, path: Path) -> bool:
+    """Success against the swept parameter, for conditions of one kind differing in one parameter."""
+    plt = _plt()
+    curves: dict[tuple[str, str, str], list[tuple[float, float, float, float]]] = {}
+    for e in evals:
+        perts = e.manifest.get("perturbations", [])
+        if len(perts) != 1:
+            continue
+        p = perts[0]
+        for key, value in p.items():
+            if key == "kind" or not isinstance(value, (int, float)) or isinstance(value, bool):
+                continue
+            n, k = len(e.records), int(e.records["success"].sum())
+            lo, hi = wilson_interval(k, n)
+            others = tuple(sorted((kk, vv) for kk, vv in p.items() if kk not in (key,)))
+            curves.setdefault((e.policy, p["kind"], key, others), []).append((float(value), k / n, lo, hi))
+    curves = {k: sorted(v) for k, v in curves.items() if len({x[0] for x in v}) >= 3}
+    if not curves:
+        return False
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    for (policy, kind, key, _), pts in curves.items():
+        x, y, lo, hi = map(np.array, zip(*pts))
+        ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3, label=f"{policy}: {kind} {key}")
+    ax.set_xlabel("swept parameter value")
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def fig_sequence(policy: str, seed: int, path: Path, times=SEQUENCE_TIMES_S) -> bool:
+    """Frames of one cycle of `policy` at `times`, rendered offscreen."""
+    from cranebench.env import ACTION_REPEAT, TIME_STEP_S, CraneGraspEnv
+    from cranebench.policies import BatchActor, resolve
+
+    plt = _plt()
+    ref = resolve(policy)
+    actor = BatchActor(ref)
+    env = CraneGraspEnv(render_mode="rgb_array", width=480, height=360, n_stack=ref.n_stack)
+    obs, _ = env.reset(seed=seed)
+    actor.reset(0, seed)
+    frames, want = [], list(times)
+    t = 0.0
+    done = False
+    while want and not done:
+        if t >= want[0] - 1e-9:
+            frames.append((want.pop(0), env.render()))
+            continue
+        obs, _, term, trunc, _ = env.step(actor.act([0], obs[None])[0])
+        t += TIME_STEP_S * ACTION_REPEAT
+        done = term or trunc
+    if done and want:
+        frames.append((t, env.render()))
+    env.close()
+    fig, axes = plt.subplots(1, len(frames), figsize=(2.4 * len(frames), 2.2))
+    for ax, (ts, img) in zip(np.atleast_1d(axes), frames):
+        ax.imshow(img[40:-20, 60:-60])
+        ax.set_title(f"{ts:.1f} s", fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+# -- the document ----------------------------------------------------------------------------
+def _versions() -> list[list[str]]:
+    rows = [["cranebench", __version__], ["python", platform.python_version()]]
+    for pkg in ("mujoco", "gymnasium", "stable-baselines3", "torch", "numpy", "pandas", "pyarrow", "matplotlib"):
+        try:
+            rows.append([pkg, metadata.version(pkg)])
+        except metadata.PackageNotFoundError:
+            rows.append([pkg, "not installed"])
+    return rows
+
+
+def build_report(results: Path, out: Path, fmt: str = "both", reference: str = "A",
+                 policies_dir: Path = Path("policies"), render: bool = True) -> dict[str, Path]:
+    """Write the report of `results` into `out`; return the paths written."""
+    if fmt not in ("md", "pdf", "both"):
+        raise ReportError(f"format must be md, pdf or both, got {fmt!r}")
+    evals = load_store(results)
+    out = Path(out)
+    figs = out / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    policies = sorted({e.policy for e in evals})
+    if reference not in policies:
+        reference = next((p for p in policies if p not in ("scripted", "random")), policies[0])
+    md = ["# cranebench report", "",
+          f"Results store `{results}`; {len(evals)} evaluations of {', '.join(policies)}. "
+          "Success intervals are 95% Wilson intervals; retention intervals are paired bootstrap "
+          "intervals over episodes that share seeds with the nominal run.", ""]
+
+    md += ["## 1. Performance (paper Table I)", ""]
+    md += [_table(*performance_rows(evals, reference, policies_dir)), ""]
+    md += ["## 2. Sensitivity (paper sec. IV-B)", ""]
+    header, rows = sensitivity_rows(evals)
+    md += [_table(header, rows) if rows else "No perturbed evaluations in the store.", ""]
+
+    md += ["## 3. Energy of successful cycles (paper Fig. 3)", ""]
+    if fig_energy(evals, figs / "energy.png"):
+        md += ["![Energy histograms](figures/energy.png)", ""]
+    md += ["## 4. Boom-tip profiles (paper Fig. 4)", ""]
+    learned = [p for p in policies if p not in ("random",)]
+    if fig_tip_profiles(evals, figs / "tip_profiles.png", learned[:2] if len(learned) >= 2 else learned):
+        md += ["![Boom-tip speed over five cycles and acceleration over one](figures/tip_profiles.png)", ""]
+    header, rows = jerk_rows(evals)
+    if rows:
+        md += [_table(header, rows), ""]
+    md += ["## 5. Learning curves and curriculum (paper Fig. 5)", ""]
+    if fig_learning(policies_dir, policies, figs / "learning.png"):
+        md += ["![Success and plane height against steps](figures/learning.png)", ""]
+    else:
+        md += ["No training logs for these policies.", ""]
+    md += ["## 6. A grasp sequence (paper Fig. 6)", ""]
+    seq_policy = reference if reference in policies else policies[0]
+    from cranebench.policies import PolicyError, resolve
+
+    try:
+        resolve(seq_policy)
+    except PolicyError:
+        md += [f"Policy {seq_policy} is not available here to render.", ""]
+        render = False
+    if render:
+        nominal = next((e for e in evals if e.policy == seq_policy and e.condition == "nominal"), None)
+        if nominal is not None:
+            ok = nominal.records[nominal.records["success"]]
+            row = ok.iloc[0] if len(ok) else nominal.records.iloc[0]
+            if fig_sequence(seq_policy, int(row["seed"]), figs / "sequence.png"):
+                md += [f"![Grasp sequence of {seq_policy}, episode {int(row['episode'])}](figures/sequence.png)",
+                       "", f"{seq_policy}, episode {int(row['episode'])} (seed {int(row['seed'])}), "
+                       f"frames at {', '.join(f'{t:g}' for t in SEQUENCE_TIMES_S)} s.", ""]
+    md += ["## 7. Where it fails", ""]
+    if fig_failure_map(evals, figs / "failure_map.png"):
+        md += ["![Log positions by outcome](figures/failure_map.png)", ""]
+    if fig_grasp_posture(evals, figs / "grasp_posture.png"):
+        md += ["![Actuator positions at grasp](figures/grasp_posture.png)", ""]
+    md += ["## 8. Robustness curves", ""]
+    if fig_sweeps(evals, figs / "sweeps.png"):
+        md += ["![Success against swept parameters](figures/sweeps.png)", ""]
+    else:
+        md += ["No sweeps in the store (`cranebench eval POLICY --sweep slope:grade=0,0.05,...,0.3`).", ""]
+    md += ["## 9. Reproducibility", "", _table(["package", "version"], _versions()), ""]
+    rows = [[e.policy, e.label, e.seed, len(e.records), e.manifest.get("policy_sha256", "")[:12] or "-",
+             f"`{e.manifest.get('command') or '-'}`"] for e in sorted(evals, key=lambda e: (e.policy, e.label))]
+    md += [_table(["policy", "condition", "seed", "episodes", "policy sha256", "command"], rows), ""]
+
+    text = "\n".join(md)
+    written = {}
+    if fmt in ("md", "both"):
+        (out / "report.md").write_text(text)
+        written["md"] = out / "report.md"
+    if fmt in ("pdf", "both"):
+        written["pdf"] = write_pdf(text, out / "report.pdf", base=out)
+    return written
+
+
+CSS = """
+@page { size: A4; margin: 14mm; }
+body { font-family: sans-serif; font-size: 9pt; }
+table { border-collapse: collapse; margin: 6pt 0; font-size: 7.5pt; }
+th, td { border: 0.5pt solid #999; padding: 2pt 4pt; }
+img { max-width: 100%; }
+h1 { font-size: 16pt; } h2 { font-size: 12pt; margin-top: 12pt; }
+code { font-size: 7pt; }
+"""
+
+
+def write_pdf(markdown_text: str, path: Path, base: Path) -> Path:
+    import markdown
+    import weasyprint
+
+    html = markdown.markdown(markdown_text, extensions=["tables"])
+    doc = f"<html><head><meta charset='utf-8'><style>{CSS}</style></head><body>{html}</body></html>"
+    weasyprint.HTML(string=doc, base_url=str(base)).write_pdf(str(path))
+    return path
