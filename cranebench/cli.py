@@ -162,10 +162,11 @@ def list_perturbations() -> None:
 
     from rich.table import Table
 
-    from cranebench.perturbations import KINDS, PerturbationError, presets
+    from cranebench.perturbations import KINDS, PerturbationError, presets, sweep_presets
 
     try:
         found = presets()
+        sweeps = sweep_presets()
     except PerturbationError as exc:
         _fail(str(exc))
     table = Table(title="Presets (perturbations/*.toml)")
@@ -183,6 +184,13 @@ def list_perturbations() -> None:
         params = ", ".join(f"{f.name}={f.default}" for f in dataclasses.fields(cls))
         kinds.add_row(kind, params, cls.summary)
     console.print(kinds)
+    if sweeps:
+        table = Table(title="Sweep presets (use as --sweep NAME)")
+        for col in ("sweep", "perturbation", "parameter", "values", "description"):
+            table.add_column(col)
+        for name, (pert, param, values, description) in sweeps.items():
+            table.add_row(name, pert, param, ", ".join(f"{v:g}" for v in values), description)
+        console.print(table)
 
 
 PAPER_PRESETS = ("nominal", "dynamic-vehicle", "slope", "position-noise-1r", "position-noise-2r",

@@ -300,11 +300,17 @@ def _build(kind: str, params: dict[str, Any], where: str) -> Perturbation:
     return p
 
 
-def load_preset(path: Path) -> Preset:
+def _read_toml(path: Path) -> dict:
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise PerturbationError(f"{path}: malformed TOML: {exc}") from None
+
+
+def load_preset(path: Path) -> Preset:
+    data = _read_toml(path)
+    if "sweep" in data:
+        raise PerturbationError(f"{path} is a sweep preset; use it with --sweep {path.stem}")
     entries = data.get("perturbation", [])
     if not isinstance(entries, list):
         raise PerturbationError(f"{path}: 'perturbation' must be an array of tables ([[perturbation]])")
@@ -329,7 +335,25 @@ def presets(directory: Path | None = None) -> dict[str, Preset]:
     found: dict[str, Preset] = {}
     for d in preset_dirs(directory):
         for p in sorted(d.glob("*.toml")):
-            found.setdefault(p.stem, load_preset(p))
+            if p.stem not in found and "sweep" not in _read_toml(p):
+                found[p.stem] = load_preset(p)
+    return found
+
+
+def sweep_presets(directory: Path | None = None) -> dict[str, tuple[str, str, list[float], str]]:
+    """Sweep presets: TOML files with a [sweep] table (perturbation, param, values, description)."""
+    found = {}
+    for d in preset_dirs(directory):
+        for p in sorted(d.glob("*.toml")):
+            data = _read_toml(p)
+            if p.stem in found or "sweep" not in data:
+                continue
+            sw = data["sweep"]
+            try:
+                found[p.stem] = (str(sw["perturbation"]), str(sw["param"]), [float(v) for v in sw["values"]],
+                                 str(data.get("description", "")))
+            except (KeyError, TypeError, ValueError):
+                raise PerturbationError(f"{p}: [sweep] needs perturbation (a preset or kind), param and a list of numeric values") from None
     return found
 
 
@@ -359,8 +383,18 @@ def parse_spec(spec: str, directory: Path | None = None) -> tuple[Perturbation, 
     raise PerturbationError(f"unknown perturbation {name!r}; valid presets and kinds: {', '.join(valid)}")
 
 
-def parse_sweep(sweep: str) -> tuple[str, str, list[float]]:
-    """`NAME:param=v1,v2,...` or `NAME:param=a,b,...,z` (arithmetic) -> (name, param, values)."""
+def parse_sweep(sweep: str, directory: Path | None = None) -> tuple[str, str, list[float]]:
+    """`NAME:param=v1,v2,...`, `NAME:param=a,b,...,z` (arithmetic) or a sweep preset's name.
+
+    Returns (perturbation name, parameter, values).
+    """
+    if ":" not in sweep:
+        known = sweep_presets(directory)
+        if sweep in known:
+            name, param, values, _ = known[sweep]
+            return name, param, values
+        raise PerturbationError(f"unknown sweep preset {sweep!r}; valid: {', '.join(sorted(known)) or 'none'}, "
+                                "or NAME:param=v1,v2,...")
     name, _, rest = sweep.partition(":")
     param, eq, values = rest.partition("=")
     if not name or not param or not eq or not values:

@@ -147,11 +147,23 @@ def test_spec_parameters_and_errors(tmp_path):
 def test_sweep_expansion():
     assert parse_sweep("slope:grade=0,0.05,...,0.3") == ("slope", "grade", [0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3])
     assert parse_sweep("mass:scale=1,1.1") == ("mass", "scale", [1.0, 1.1])
-    with pytest.raises(PerturbationError, match="must look like NAME:param="):
+    with pytest.raises(PerturbationError, match="unknown sweep preset 'slope'; valid: .*or NAME:param=v1,v2"):
         parse_sweep("slope")
+    with pytest.raises(PerturbationError, match="must look like NAME:param="):
+        parse_sweep("slope:grade")
 
 
 def test_every_kind_has_a_summary_and_defaults_validate():
     for kind, cls in KINDS.items():
         assert cls.summary
         cls().validate()
+
+
+def test_sweep_presets():
+    name, param, values = parse_sweep("slope-sweep")
+    assert (name, param) == ("slope", "grade") and 0.176 in values and values == sorted(values)
+    assert "slope-sweep" not in presets()
+    with pytest.raises(PerturbationError, match="is a sweep preset; use it with --sweep slope-sweep"):
+        parse_spec("slope-sweep")
+    with pytest.raises(PerturbationError, match="unknown sweep preset 'nope'; valid: .*slope-sweep"):
+        parse_sweep("nope")
