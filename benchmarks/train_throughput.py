@@ -4,7 +4,7 @@ The trivial env has the same observation and action shapes and costs nothing to 
 it, with the same network, rollout and update settings, is the ceiling for any env on this
 machine. Target (training issue): at least 2,500 agent steps/s.
 
-    python benchmarks/train_throughput.py [--steps 40960] [--vec-env dummy subproc]
+    python benchmarks/train_throughput.py [--steps 40960] [--vec-env dummy subproc batched]
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def ours(config: TrainConfig) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=40_960)
-    parser.add_argument("--vec-env", nargs="+", default=["dummy", "subproc"])
+    parser.add_argument("--vec-env", nargs="+", default=["dummy", "subproc", "batched"])
     args = parser.parse_args()
     base = TrainConfig(name="bench", steps=args.steps, checkpoint_every=10**12)
     top = ceiling(base, args.steps)

@@ -47,7 +47,8 @@ def train(
     envs: Annotated[int, typer.Option(help="Parallel environments.")] = 8,
     name: Annotated[Optional[str], typer.Option(help="Folder under --policies-dir (default: A, or E with --energy).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in policies/NAME from its checkpoint.")] = False,
-    vec_env: Annotated[str, typer.Option(help="'dummy' (one process) or 'subproc' (one process per env).")] = "dummy",
+    vec_env: Annotated[str, typer.Option(help="'batched' (envs packed into --workers processes), 'subproc' (a process per env) or 'dummy' (one process).")] = "dummy",
+    workers: Annotated[int, typer.Option(help="Processes of the batched vec env.")] = 2,
     policies_dir: Annotated[Path, typer.Option(help="Where policies are written.")] = Path("policies"),
 ) -> None:
     """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D)."""
@@ -62,7 +63,7 @@ def train(
             config = dataclasses.replace(config, steps=steps if steps is not None else config.steps)
         else:
             config = TrainConfig(name=run_name, energy=energy, seed=seed, steps=steps if steps is not None else 5_000_000,
-                                 n_envs=envs, vec_env=vec_env)
+                                 n_envs=envs, vec_env=vec_env, workers=workers)
         config.validate()
         out = run_training(config, policies_dir=policies_dir, resume=resume, command=_command_line())
     except (ValueError, FileExistsError, FileNotFoundError) as exc:

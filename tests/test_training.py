@@ -74,3 +74,25 @@ def test_saved_policy_loads_and_acts_deterministically(tmp_path):
     a, b = actor.act([0, 1, 2], obs), actor.act([0, 1, 2], obs)
     np.testing.assert_array_equal(a, b)
     assert a.shape == (3, 6) and np.all(np.abs(a) <= 1.0)
+
+
+def test_batched_vec_env_matches_dummy():
+    """The same seeds and actions give the same trajectories in the batched and the in-process vec env."""
+    from dataclasses import replace
+
+    base = TrainConfig(**{**TINY, "n_envs": 3})
+    a = make_vec_env(replace(base, vec_env="dummy"), lesson=0)
+    b = make_vec_env(replace(base, vec_env="batched", workers=2), lesson=0)
+    np.testing.assert_array_equal(a.reset(), b.reset())
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        act = rng.uniform(-1, 1, (3, 6))
+        oa, ra, da, ia = a.step(act)
+        ob, rb, db, ib = b.step(act)
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(da, db)
+    b.env_method("set_lesson", 5, indices=[1])
+    assert b.get_attr("lesson") == [0, 5, 0]
+    a.close()
+    b.close()

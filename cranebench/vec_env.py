@@ -1,0 +1,147 @@
+"""A vectorized env that packs several environments into each worker process.
+
+SB3's SubprocVecEnv runs one process per environment; with 8 environments on 2 cores the pipe
+round trips and context switches cost more than they save. Here `n_workers` processes each step
+a slice of the environments in a loop, with one round trip per worker and step.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper, VecEnv
+
+
+def _worker(remote, parent_remote, fns: CloudpickleWrapper) -> None:
+    parent_remote.close()
+    envs = [fn() for fn in fns.var]
+    try:
+        while True:
+            cmd, data = remote.recv()
+            if cmd == "step":
+                out = []
+                for env, action in zip(envs, data):
+                    obs, reward, terminated, truncated, info = env.step(action)
+                    done = terminated or truncated
+                    info["TimeLimit.truncated"] = truncated and not terminated
+                    reset_info = {}
+                    if done:
+                        info["terminal_observation"] = obs
+                        obs, reset_info = env.reset()
+                    out.append((obs, reward, done, info, reset_info))
+                remote.send(out)
+            elif cmd == "reset":
+                remote.send([env.reset(seed=s, **({"options": o} if o else {})) for env, (s, o) in zip(envs, data)])
+            elif cmd == "call":
+                name, args, kwargs, local = data
+                remote.send([getattr(envs[i], name)(*args, **kwargs) for i in local])
+            elif cmd == "get":
+                name, local = data
+                remote.send([envs[i].get_wrapper_attr(name) for i in local])
+            elif cmd == "set":
+                name, value, local = data
+                for i in local:
+                    setattr(envs[i], name, value)
+                remote.send(None)
+            elif cmd == "wrapped":
+                cls, local = data
+                remote.send([is_wrapped(envs[i], cls) for i in local])
+            elif cmd == "spaces":
+                remote.send((envs[0].observation_space, envs[0].action_space))
+            elif cmd == "close":
+                for env in envs:
+                    env.close()
+                remote.close()
+                return
+    except (KeyboardInterrupt, EOFError):
+        pass
+
+
+class BatchedSubprocVecEnv(VecEnv):
+    """`len(env_fns)` environments in `n_workers` processes (default: one per core, at most 2)."""
+
+    def __init__(self, env_fns: list[Callable[[], gym.Env]], n_workers: int = 2, start_method: str = "forkserver"):
+        n = len(env_fns)
+        n_workers = max(1, min(n_workers, n))
+        self._slices = [list(s) for s in np.array_split(np.arange(n), n_workers)]
+        ctx = mp.get_context(start_method)
+        self.remotes, self.processes = [], []
+        for part in self._slices:
+            remote, work_remote = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(work_remote, remote, CloudpickleWrapper([env_fns[i] for i in part])),
+                               daemon=True)
+            proc.start()
+            work_remote.close()
+            self.remotes.append(remote)
+            self.processes.append(proc)
+        self.remotes[0].send(("spaces", None))
+        observation_space, action_space = self.remotes[0].recv()
+        super().__init__(n, observation_space, action_space)
+        self.closed = False
+
+    def _owners(self, indices) -> dict[int, list[int]]:
+        """Worker -> local indices of the environments in `indices`."""
+        owners: dict[int, list[int]] = {}
+        for i in self._get_indices(indices):
+            for w, part in enumerate(self._slices):
+                if i in part:
+                    owners.setdefault(w, []).append(part.index(i))
+        return owners
+
+    def step_async(self, actions: np.ndarray) -> None:
+        for remote, part in zip(self.remotes, self._slices):
+            remote.send(("step", [actions[i] for i in part]))
+
+    def step_wait(self):
+        results = [r for remote in self.remotes for r in remote.recv()]
+        obs, rewards, dones, infos, reset_infos = zip(*results)
+        self.reset_infos = list(reset_infos)
+        return np.stack(obs), np.array(rewards, dtype=np.float32), np.array(dones), list(infos)
+
+    def reset(self):
+        for remote, part in zip(self.remotes, self._slices):
+            remote.send(("reset", [(self._seeds[i], self._options[i]) for i in part]))
+        results = [r for remote in self.remotes for r in remote.recv()]
+        obs, self.reset_infos = zip(*results)
+        self.reset_infos = list(self.reset_infos)
+        self._reset_seeds()
+        self._reset_options()
+        return np.stack(obs)
+
+    def _gather(self, cmd: str, payload: Callable[[list[int]], Any], indices) -> list[Any]:
+        owners = self._owners(indices)
+        for w, local in owners.items():
+            self.remotes[w].send((cmd, payload(local)))
+        out = []
+        for w in owners:
+            out.extend(self.remotes[w].recv())
+        return out
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        return self._gather("call", lambda local: (method_name, method_args, method_kwargs, local), indices)
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return self._gather("get", lambda local: (attr_name, local), indices)
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        owners = self._owners(indices)
+        for w, local in owners.items():
+            self.remotes[w].send(("set", (attr_name, value, local)))
+        for w in owners:
+            self.remotes[w].recv()
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return self._gather("wrapped", lambda local: (wrapper_class, local), indices)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        for remote in self.remotes:
+            remote.send(("close", None))
+        for proc in self.processes:
+            proc.join()
+        self.closed = True
