@@ -1,9 +1,10 @@
 """The curriculum of the grasping task (paper, sec. III-D) as plain data.
 
-An artificial plane carries the log. Lessons 0-3 keep it just beneath the grapple's start pose
-and grow the log area around the point under the grapple; each later lesson lowers the plane by
-0.1 m and moves the area a step toward the full task's area beside the vehicle, until the plane
-merges with the ground in the last lesson, which is the full task.
+An artificial plane carries the log. Lessons 0-3 keep it just beneath the grapple's start pose,
+above the bunk stakes, while the log area grows from a patch under the grapple and moves out to
+the full task's area beside the vehicle (paper Fig. 1, red to blue); each later lesson lowers the
+plane by 0.1 m over that area, until it merges with the ground in the last lesson, which is the
+full task. Moving the area while the plane is still high keeps the descent clear of the bunk.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ TASK_AREA_M = (-2.5, 0.5, -5.2, -3.4)  # x_lo, x_hi, y_lo, y_hi (estimate; paper
 TASK_YAW_RAD = (-math.pi / 3, math.pi / 3)  # log yaw about the vehicle x axis (estimate)
 EXPANDING_LESSONS = 4  # lessons 0-3 (paper, sec. III-D)
 PLANE_STEP_M = 0.1  # plane drop between later lessons (paper, sec. III-D)
-START_HALF_SIZES_M = (0.1, 0.35, 0.65, 1.0)  # half-size of the area in lessons 0-3 (estimate)
-START_YAW_HALF_RAD = tuple(math.radians(a) for a in (5.0, 15.0, 25.0, 35.0))  # (estimate)
+START_HALF_SIZE_M = 0.1  # half-size of the lesson-0 patch under the grapple (estimate)
+START_YAW_HALF_RAD = math.radians(5.0)  # half-range of the lesson-0 yaw about the grapple's (estimate)
 
 
 @dataclass(frozen=True)
@@ -46,15 +47,15 @@ def build_lessons(start_xy: tuple[float, float], start_yaw: float,
     """
     lessons = []
     x0, y0 = start_xy
-    for k, (half, yaw) in enumerate(zip(START_HALF_SIZES_M, START_YAW_HALF_RAD)):
-        lessons.append(Lesson(k, start_plane_m, (x0 - half, x0 + half, y0 - half, y0 + half),
-                              (start_yaw - yaw, start_yaw + yaw), plane_claw_collision=False))
-    first_area, first_yaw = lessons[-1].area_m, lessons[-1].yaw_rad
+    patch = (x0 - START_HALF_SIZE_M, x0 + START_HALF_SIZE_M, y0 - START_HALF_SIZE_M, y0 + START_HALF_SIZE_M)
+    yaw0 = (start_yaw - START_YAW_HALF_RAD, start_yaw + START_YAW_HALF_RAD)
+    for k in range(EXPANDING_LESSONS):
+        s = k / (EXPANDING_LESSONS - 1)
+        area = tuple(_lerp(a, b, s) for a, b in zip(patch, TASK_AREA_M))
+        yaw = tuple(_lerp(a, b, s) for a, b in zip(yaw0, TASK_YAW_RAD))
+        lessons.append(Lesson(k, start_plane_m, area, yaw, plane_claw_collision=False))
     drops = math.ceil(start_plane_m / PLANE_STEP_M - 1e-9)
     for j in range(1, drops + 1):
-        s = j / drops
         height = max(start_plane_m - j * PLANE_STEP_M, 0.0)
-        area = tuple(_lerp(a, b, s) for a, b in zip(first_area, TASK_AREA_M))
-        yaw = tuple(_lerp(a, b, s) for a, b in zip(first_yaw, TASK_YAW_RAD))
-        lessons.append(Lesson(len(lessons), round(height, 6), area, yaw, plane_claw_collision=True))
+        lessons.append(Lesson(len(lessons), round(height, 6), TASK_AREA_M, TASK_YAW_RAD, plane_claw_collision=True))
     return tuple(lessons)
