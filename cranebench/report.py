@@ -182,6 +182,13 @@ def _plt():
     return plt
 
 
+def _finish(fig, path: Path) -> bool:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    _plt().close(fig)
+    return True
+
+
 def fig_energy(evals, path: Path) -> bool:
     plt = _plt()
     nominal = [e for e in evals if e.condition == "nominal" and e.records["success"].any()]
@@ -195,10 +202,7 @@ def fig_energy(evals, path: Path) -> bool:
     ax.set_ylabel("successful cycles")
     ax.set_title("Energy of successful cycles, nominal task")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return True
+    return _finish(fig, path)
 
 
 def fig_tip_profiles(evals, path: Path, policies: list[str]) -> bool:
@@ -222,10 +226,7 @@ def fig_tip_profiles(evals, path: Path, policies: list[str]) -> bool:
     ax2.set_xlabel("time in one cycle (s)")
     ax2.set_ylabel("boom-tip acceleration (m/s^2)")
     ax2.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return True
+    return _finish(fig, path)
 
 
 def fig_learning(policies_dir: Path, names: list[str], path: Path) -> bool:
@@ -255,10 +256,7 @@ def fig_learning(policies_dir: Path, names: list[str], path: Path) -> bool:
     ax2.set_xlabel("agent steps")
     ax2.set_ylabel("curriculum plane height (m)")
     ax1.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return True
+    return _finish(fig, path)
 
 
 def fig_failure_map(evals, path: Path) -> bool:
@@ -276,10 +274,7 @@ def fig_failure_map(evals, path: Path) -> bool:
         ax.set_ylabel("log y (m)")
         ax.set_aspect("equal")
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return True
+    return _finish(fig, path)
 
 
 def fig_grasp_posture(evals, path: Path) -> bool:
@@ -295,10 +290,7 @@ def fig_grasp_posture(evals, path: Path) -> bool:
         ax.set_xlabel(f"{q} at grasp ({units[q]})")
     axes[0].set_ylabel("successful cycles")
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return True
+    return _finish(fig, path)
 
 
 def fig_sweeps(evals, path: Path) -> bool:
@@ -328,10 +320,7 @@ def fig_sweeps(evals, path: Path) -> bool:
     ax.set_ylabel("success rate (95% CI)")
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return True
+    return _finish(fig, path)
 
 
 def fig_sequence(policy: str, seed: int, path: Path, times=SEQUENCE_TIMES_S) -> bool:
@@ -363,10 +352,7 @@ def fig_sequence(policy: str, seed: int, path: Path, times=SEQUENCE_TIMES_S) -> 
         ax.imshow(img[40:-20, 60:-60])
         ax.set_title(f"{ts:.1f} s", fontsize=9)
         ax.axis("off")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return True
+    return _finish(fig, path)
 
 
 # -- the document ----------------------------------------------------------------------------
