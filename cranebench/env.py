@@ -36,8 +36,8 @@ ENCLOSE_MIN_COS = 0.5  # log axis within 60 deg of the claws' closing plane norm
 LIMIT_TOL = 0.005  # rad or m from a range limit counts as at the limit
 FORCE_SATURATION = 0.99  # fraction of the force limit that counts as maximum force
 # Shaping (paper, sec. III-D; scales are estimates).
-SHAPING_LENGTH_M = 1.0
-ORIENT_TOL_RAD = np.radians(30.0)
+SHAPING_LENGTH_M = 2.0
+ORIENT_TOL_RAD = np.radians(45.0)
 
 TERMINATIONS = ("success", "timeout", "bunk_collision", "limit_force", "unstable")
 
@@ -73,9 +73,9 @@ class CraneGraspEnv(gym.Env):
     - success: `success_reward`, divided by `1 + E / energy_scale_J` when `energy=True`, where E
       is the q1-q4 work up to grasp initiation; the episode then terminates;
     - shaping, every agent step: `shaping_weight * p * (1 + s) / 2` with proximity
-      `p = exp(-d / 1 m)`, d the boom tip's distance from the point above the log where a
+      `p = exp(-d / 2 m)`, d the boom tip's distance from the point above the log where a
       centred grasp puts it, and `s = 1 - |q4 speed| / q4 limit`; zero while q4 is at a range limit
-      or the grapple's yaw is more than 30 deg from the log's;
+      or the grapple's yaw is more than 45 deg from the log's;
     - failure terminations (bunk collision, maximum force at a q1-q3 range limit, instability)
       end the episode with a return of zero from there on: the failing step earns nothing and
       forfeits all later shaping and the success reward (`failure_return="forfeit"`, default).
@@ -110,7 +110,7 @@ class CraneGraspEnv(gym.Env):
         energy: bool = False,
         energy_scale_J: float = 50_000.0,
         success_reward: float = 100.0,
-        shaping_weight: float = 0.01,
+        shaping_weight: float = 0.05,
         n_stack: int = 8,
         render_mode: str | None = None,
         width: int = 640,

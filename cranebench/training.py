@@ -47,6 +47,8 @@ class TrainConfig:
     batch_size: int = 512  # (estimate)
     n_epochs: int = 5  # (estimate)
     net_arch: tuple[int, ...] = (256, 256, 256)
+    log_std_init: float = -0.5  # initial log std of the Gaussian policy (estimate; SB3's default 0
+    # let the entropy bonus drive the std above 1 before any grasp was found, in a trial run here)
     log_length_m: float = 1.5  # the paper trains on 1.5 m logs
     energy_scale_J: float = 10_000.0
     advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
@@ -286,7 +288,8 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
             n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
             gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
             ent_coef=config.ent_coef, seed=config.seed, device=config.device, verbose=0,
-            policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU},
+            policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU,
+                           "log_std_init": config.log_std_init},
         )
     callback = curriculum_callback(config, run_dir, state)
     interrupted = False
