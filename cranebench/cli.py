@@ -50,6 +50,9 @@ def train(
     vec_env: Annotated[str, typer.Option(help="'batched' (envs packed into --workers processes), 'subproc' (a process per env) or 'dummy' (one process).")] = "dummy",
     workers: Annotated[int, typer.Option(help="Processes of the batched vec env.")] = 2,
     policies_dir: Annotated[Path, typer.Option(help="Where policies are written.")] = Path("policies"),
+    seeds: Annotated[Optional[str], typer.Option(help="Several runs, one per seed, e.g. 1,2,3: named NAME-seedS.")] = None,
+    backend: Annotated[str, typer.Option(help="With --seeds: 'local' (in turn) or 'ray' (parallel tasks).")] = "local",
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster address (default: start or join a local one).")] = None,
 ) -> None:
     """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D)."""
     import dataclasses
@@ -65,6 +68,20 @@ def train(
             config = TrainConfig(name=run_name, energy=energy, seed=seed, steps=steps if steps is not None else 5_000_000,
                                  n_envs=envs, vec_env=vec_env, workers=workers)
         config.validate()
+        if seeds is not None:
+            try:
+                seed_list = [int(x) for x in seeds.split(",") if x.strip()]
+            except ValueError:
+                raise ValueError(f"--seeds must be integers separated by commas, e.g. 1,2,3; got {seeds!r}") from None
+            if not seed_list:
+                raise ValueError("--seeds needs at least one seed, e.g. 1,2,3")
+            from cranebench.training import train_seeds
+
+            for out in train_seeds(config, seed_list, policies_dir, backend, address, _command_line()):
+                console.print(f"policy written to {out}")
+            return
+        if backend != "local":
+            raise ValueError("--backend ray applies to several seeds: pass --seeds 1,2,3")
         out = run_training(config, policies_dir=policies_dir, resume=resume, command=_command_line())
     except (ValueError, FileExistsError, FileNotFoundError) as exc:
         _fail(str(exc))
@@ -85,6 +102,8 @@ def eval_(
     batch: Annotated[int, typer.Option(help="Environments stepped together in each worker.")] = 8,
     trajectories: Annotated[int, typer.Option(help="Keep boom-tip traces of this many episodes.")] = 5,
     results: Annotated[Path, typer.Option(help="Results store.")] = Path("results"),
+    backend: Annotated[str, typer.Option(help="'local' (worker processes) or 'ray' (chunks of episodes as Ray tasks).")] = "local",
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster address (default: start or join a local one).")] = None,
 ) -> None:
     """Evaluate POLICY over many seeded episodes under a perturbation and keep every episode's record."""
     from cranebench.evaluation import EvalConfig, EvaluationError
@@ -104,7 +123,8 @@ def eval_(
                 parse_spec(c[-1])
         for cond in conditions:
             config = EvalConfig(policy=policy, perturb=cond, episodes=episodes, seed=seed, workers=workers,
-                                batch=batch, trajectories=trajectories, results_dir=str(results))
+                                batch=batch, trajectories=trajectories, results_dir=str(results),
+                                backend=backend, address=address)
             config.validate()
             frame = _run_eval(config)
             _print_summary(config, frame)
@@ -225,6 +245,8 @@ def suite(
     results: Annotated[Path, typer.Option(help="Results store.")] = Path("results"),
     out: Annotated[Path, typer.Option(help="Report folder.")] = Path("reports/suite"),
     policies_dir: Annotated[Path, typer.Option(help="Shipped policies.")] = Path("policies"),
+    backend: Annotated[str, typer.Option(help="'local' or 'ray'.")] = "local",
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster address.")] = None,
 ) -> None:
     """The whole benchmark: every shipped policy and the scripted baseline under every paper preset, then the report."""
     from cranebench.evaluation import EvalConfig, EvaluationError
@@ -240,7 +262,8 @@ def suite(
         for policy in policies:
             for preset in PAPER_PRESETS:
                 config = EvalConfig(policy=policy, perturb=() if preset == "nominal" else (preset,), episodes=episodes,
-                                    seed=seed, workers=workers, results_dir=str(results))
+                                    seed=seed, workers=workers, results_dir=str(results), backend=backend,
+                                    address=address)
                 frame = _run_eval(config)
                 _print_summary(config, frame)
         written = build_report(results, out, policies_dir=policies_dir)

@@ -50,9 +50,14 @@ class EvalConfig:
     batch: int = 8
     trajectories: int = 5
     results_dir: str = str(RESULTS_DIR)
+    backend: str = "local"  # "local" (worker processes) or "ray"
+    address: str | None = None  # Ray cluster address; None starts or joins a local instance
+    chunk: int = 25  # episodes per Ray task
 
     def validate(self) -> None:
-        for name, value, low in (("episodes", self.episodes, 1), ("workers", self.workers, 1),
+        if self.backend not in ("local", "ray"):
+            raise EvaluationError(f"--backend must be 'local' or 'ray', got {self.backend!r}")
+        for name, value, low in (("episodes", self.episodes, 1), ("workers", self.workers, 1), ("chunk", self.chunk, 1),
                                  ("batch", self.batch, 1), ("trajectories", self.trajectories, 0)):
             if not isinstance(value, int) or value < low:
                 raise EvaluationError(f"--{name} must be an integer >= {low}, got {value}")
@@ -105,68 +110,162 @@ def _driver_alive(pid: int) -> bool:
     return True
 
 
-def _worker(config: EvalConfig, ref: PolicyRef, episodes: list[int], out: mp.Queue, traj_dir: str,
-            driver_pid: int) -> None:
-    """Run `episodes` with `config.batch` envs in lockstep; put each finished record on `out`.
+TRACE_COLUMNS = ["t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s"]
 
-    Exits on its own if the driver process is gone (killed), so no orphan keeps computing.
+
+def simulate(config: EvalConfig, ref: PolicyRef, episodes: list[int], emit, alive=lambda: True) -> None:
+    """Run `episodes` with `config.batch` envs in lockstep, one batched policy call per step.
+
+    Calls `emit(record, trace)` as each episode finishes; `trace` is the boom-tip DataFrame for
+    episodes below `config.trajectories`, else None. Stops early when `alive()` turns false.
     """
     from cranebench.env import CraneGraspEnv
 
+    perturbations = tuple(p for spec in config.perturb for p in parse_spec(spec))
+    actor = BatchActor(ref)
+    n = min(config.batch, len(episodes))
+    envs = [CraneGraspEnv(perturbations=perturbations, n_stack=ref.n_stack, record_trace=True) for _ in range(n)]
+    todo = list(episodes)[::-1]
+    slots: dict[int, dict] = {}
+
+    def start(slot: int) -> None:
+        if not todo:
+            return
+        ep = todo.pop()
+        seed = episode_seed(config.seed, ep)
+        obs, _ = envs[slot].reset(seed=seed)
+        actor.reset(slot, seed)
+        d = envs[slot].data
+        quat = d.body("log").xquat
+        yaw = float(2 * math.atan2(quat[3], quat[0]))
+        slots[slot] = {"episode": ep, "seed": seed, "obs": obs, "trace": [],
+                       "pose": (float(d.body("log").xpos[0]), float(d.body("log").xpos[1]), yaw)}
+
+    for s in range(n):
+        start(s)
+    while slots:
+        if not alive():
+            return
+        active = sorted(slots)
+        actions = actor.act(active, np.stack([slots[s]["obs"] for s in active]))
+        for s, a in zip(active, actions):
+            state = slots[s]
+            o, _, term, trunc, info = envs[s].step(a)
+            state["obs"] = o
+            keep_trace = state["episode"] < config.trajectories
+            if keep_trace:
+                state["trace"].append(info["trace"])
+            if term or trunc:
+                trace = pd.DataFrame(np.concatenate(state["trace"]), columns=TRACE_COLUMNS) if keep_trace else None
+                emit(_record(info, envs[s], state["episode"], state["seed"], state["pose"]), trace)
+                del slots[s]
+                start(s)
+
+
+def _write_trace(traj_dir: Path, episode: int, trace: pd.DataFrame) -> None:
+    path = Path(traj_dir) / f"episode_{episode:06d}.parquet"
+    tmp = path.with_suffix(".tmp")
+    trace.to_parquet(tmp, index=False)
+    os.replace(tmp, path)
+
+
+def _worker(config: EvalConfig, ref: PolicyRef, episodes: list[int], out: mp.Queue, traj_dir: str,
+            driver_pid: int) -> None:
+    """A local worker process: puts each finished record on `out`.
+
+    Exits on its own if the driver process is gone (killed), so no orphan keeps computing.
+    """
+    def emit(record, trace):
+        if trace is not None:
+            _write_trace(Path(traj_dir), record["episode"], trace)
+        out.put(("record", record))
+
     try:
-        perturbations = tuple(p for spec in config.perturb for p in parse_spec(spec))
-        actor = BatchActor(ref)
-        n = min(config.batch, len(episodes))
-        envs = [CraneGraspEnv(perturbations=perturbations, n_stack=ref.n_stack, record_trace=True) for _ in range(n)]
-        todo = list(episodes)[::-1]
-        slots: dict[int, dict] = {}
-
-        def start(slot: int) -> bool:
-            if not todo:
-                return False
-            ep = todo.pop()
-            seed = episode_seed(config.seed, ep)
-            obs, _ = envs[slot].reset(seed=seed)
-            actor.reset(slot, seed)
-            d = envs[slot].data
-            quat = d.body("log").xquat
-            yaw = float(2 * math.atan2(quat[3], quat[0]))
-            slots[slot] = {"episode": ep, "seed": seed, "obs": obs, "trace": [],
-                           "pose": (float(d.body("log").xpos[0]), float(d.body("log").xpos[1]), yaw)}
-            return True
-
-        for s in range(n):
-            start(s)
-        while slots:
-            if not _driver_alive(driver_pid):
-                return
-            active = sorted(slots)
-            obs = np.stack([slots[s]["obs"] for s in active])
-            actions = actor.act(active, obs)
-            for s, a in zip(active, actions):
-                state = slots[s]
-                o, _, term, trunc, info = envs[s].step(a)
-                state["obs"] = o
-                keep_trace = state["episode"] < config.trajectories
-                if keep_trace:
-                    state["trace"].append(info["trace"])
-                if term or trunc:
-                    if keep_trace:
-                        tr = np.concatenate(state["trace"])
-                        df = pd.DataFrame(tr, columns=["t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s"])
-                        path = Path(traj_dir) / f"episode_{state['episode']:06d}.parquet"
-                        tmp = path.with_suffix(".tmp")
-                        df.to_parquet(tmp, index=False)
-                        os.replace(tmp, path)
-                    out.put(("record", _record(info, envs[s], state["episode"], state["seed"], state["pose"])))
-                    del slots[s]
-                    start(s)
+        simulate(config, ref, episodes, emit, alive=lambda: _driver_alive(driver_pid))
         out.put(("done", None))
     except Exception as exc:  # reported to the parent, which stops cleanly
         out.put(("error", f"{type(exc).__name__}: {exc}"))
 
 
+def _chunk(config: EvalConfig, ref: PolicyRef, episodes: list[int]) -> list[tuple[dict, pd.DataFrame | None]]:
+    """A Ray task: a chunk of episodes, returned whole (the driver writes them)."""
+    out = []
+    simulate(config, ref, episodes, lambda record, trace: out.append((record, trace)))
+    return out
+
+
 # -- driver ----------------------------------------------------------------------------------
+def _run_local(config: EvalConfig, ref: PolicyRef, todo: list[int], traj_dir: Path, keep) -> None:
+    ctx = mp.get_context("forkserver")
+    results: mp.Queue = ctx.Queue()
+    n_workers = min(config.workers, len(todo))
+    shares = [todo[w::n_workers] for w in range(n_workers)]
+    procs = [ctx.Process(target=_worker, args=(config, ref, share, results, str(traj_dir), os.getpid()), daemon=True)
+             for share in shares]
+    for p in procs:
+        p.start()
+    running = len(procs)
+    try:
+        while running:
+            try:
+                kind, payload = results.get(timeout=1.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs):
+                    raise EvaluationError("an evaluation worker died; finished episodes are kept, "
+                                          "rerun the same command to continue") from None
+                continue
+            if kind == "record":
+                keep(payload)
+            elif kind == "done":
+                running -= 1
+            else:
+                raise EvaluationError(f"evaluation worker failed: {payload}")
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join()
+
+
+def ray_init(address: str | None) -> None:
+    """Join the Ray cluster at `address`, or start a local instance; reuse one already up."""
+    try:
+        import ray
+    except ImportError:
+        raise EvaluationError("--backend ray needs Ray: pip install 'cranebench[ray]'") from None
+    if not ray.is_initialized():
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}})
+        except (ConnectionError, ValueError, RuntimeError) as exc:
+            raise EvaluationError(f"cannot reach a Ray cluster at {address!r}: {exc}") from None
+
+
+def _run_ray(config: EvalConfig, ref: PolicyRef, todo: list[int], traj_dir: Path, keep) -> None:
+    """Chunks of episodes as Ray tasks; a task whose worker dies is retried by Ray, whole."""
+    import ray
+
+    ray_init(config.address)
+    task = ray.remote(num_cpus=1, max_retries=5, retry_exceptions=False)(_chunk)
+    pending = [task.remote(config, ref, todo[i:i + config.chunk]) for i in range(0, len(todo), config.chunk)]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            try:
+                results = ray.get(done[0])
+            except ray.exceptions.RayError as exc:
+                raise EvaluationError(f"a Ray task failed beyond its retries: {type(exc).__name__}; finished "
+                                      "episodes are kept, rerun the same command to continue") from None
+            for record, trace in results:
+                if trace is not None:
+                    _write_trace(traj_dir, record["episode"], trace)
+                keep(record)
+    finally:
+        for ref_ in pending:
+            ray.cancel(ref_, force=True)
+
+
 def _read_records(path: Path) -> list[dict]:
     records = []
     if path.exists():
@@ -225,44 +324,20 @@ def run_evaluation(config: EvalConfig, progress=None, command: str | None = None
         progress(finished, config.episodes, successes, 0.0)
 
     if todo:
-        ctx = mp.get_context("forkserver")
-        results: mp.Queue = ctx.Queue()
-        n_workers = min(config.workers, len(todo))
-        shares = [todo[w::n_workers] for w in range(n_workers)]
-        procs = [ctx.Process(target=_worker, args=(config, ref, share, results, str(out_dir / "trajectories"), os.getpid()),
-                             daemon=True)
-                 for share in shares]
-        for p in procs:
-            p.start()
-        running = len(procs)
-        try:
-            with open(log_path, "a") as log:
-                while running:
-                    try:
-                        kind, payload = results.get(timeout=1.0)
-                    except queue.Empty:
-                        if not any(p.is_alive() for p in procs):
-                            raise EvaluationError("an evaluation worker died; finished episodes are kept, rerun the same command to continue") from None
-                        continue
-                    if kind == "record":
-                        log.write(json.dumps(payload) + "\n")
-                        log.flush()
-                        os.fsync(log.fileno())
-                        records.append(payload)
-                        finished += 1
-                        successes += payload["success"]
-                        if progress:
-                            progress(finished, config.episodes, successes, time.time() - t0)
-                    elif kind == "done":
-                        running -= 1
-                    else:
-                        raise EvaluationError(f"evaluation worker failed: {payload}")
-        finally:
-            for p in procs:
-                if p.is_alive():
-                    p.terminate()
-            for p in procs:
-                p.join()
+        with open(log_path, "a") as log:
+            def keep(record: dict) -> None:
+                nonlocal finished, successes
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                os.fsync(log.fileno())
+                records.append(record)
+                finished += 1
+                successes += record["success"]
+                if progress:
+                    progress(finished, config.episodes, successes, time.time() - t0)
+
+            run = _run_ray if config.backend == "ray" else _run_local
+            run(config, ref, todo, out_dir / "trajectories", keep)
 
     frame = pd.DataFrame([r for r in records if r["episode"] < config.episodes]).sort_values("episode")
     frame = frame.reset_index(drop=True)

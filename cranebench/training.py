@@ -319,3 +319,27 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
     if interrupted:
         raise KeyboardInterrupt
     return run_dir
+
+
+def train_or_resume(config: TrainConfig, policies_dir: Path = POLICIES_DIR, command: str | None = None) -> Path:
+    """Train `config`, or continue it from its checkpoint if one exists (a retried task resumes)."""
+    resume = (Path(policies_dir) / config.name / STATE_FILE).exists()
+    return train(config, policies_dir=policies_dir, resume=resume, command=command)
+
+
+def train_seeds(config: TrainConfig, seeds: list[int], policies_dir: Path = POLICIES_DIR, backend: str = "local",
+                address: str | None = None, command: str | None = None) -> list[Path]:
+    """One run per seed, named `<name>-seed<S>`: in turn locally, or as parallel Ray tasks."""
+    configs = [dataclasses.replace(config, seed=s, name=f"{config.name}-seed{s}") for s in seeds]
+    if backend == "local":
+        return [train_or_resume(c, policies_dir, command) for c in configs]
+    if backend != "ray":
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    import ray
+
+    from cranebench.evaluation import ray_init
+
+    ray_init(address)
+    task = ray.remote(num_cpus=1, max_retries=3)(train_or_resume)
+    policies_dir = Path(policies_dir).resolve()  # workers share the driver's file system
+    return ray.get([task.remote(dataclasses.replace(c, vec_env="dummy"), policies_dir, command) for c in configs])
