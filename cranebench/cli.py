@@ -53,11 +53,13 @@ def train(
     seeds: Annotated[Optional[str], typer.Option(help="Several runs, one per seed, e.g. 1,2,3: named NAME-seedS.")] = None,
     backend: Annotated[str, typer.Option(help="With --seeds: 'local' (in turn) or 'ray' (parallel tasks).")] = "local",
     address: Annotated[Optional[str], typer.Option(help="Ray cluster address (default: start or join a local one).")] = None,
+    config_file: Annotated[Optional[Path], typer.Option("--config", help="TOML file of training settings (fields of TrainConfig).")] = None,
+    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one setting, e.g. --set learning_rate=3e-4. Repeatable.")] = None,
 ) -> None:
     """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D)."""
     import dataclasses
 
-    from cranebench.training import TrainConfig, saved_config, train as run_training
+    from cranebench.training import TrainConfig, config_with_overrides, saved_config, train as run_training
 
     run_name = name or ("E" if energy else "A")
     try:
@@ -67,6 +69,7 @@ def train(
         else:
             config = TrainConfig(name=run_name, energy=energy, seed=seed, steps=steps if steps is not None else 5_000_000,
                                  n_envs=envs, vec_env=vec_env, workers=workers)
+            config = config_with_overrides(config, config_file, set_ or [])
         config.validate()
         if seeds is not None:
             try:

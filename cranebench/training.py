@@ -232,6 +232,45 @@ def linear_schedule(initial: float):
     return lambda progress_remaining: progress_remaining * initial
 
 
+def config_with_overrides(base: TrainConfig, path: Path | None = None, sets: list[str] = ()) -> TrainConfig:
+    """`base` updated from a TOML file of TrainConfig fields, then from `key=value` strings."""
+    import tomllib
+
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    updates: dict = {}
+    if path is not None:
+        try:
+            updates.update(tomllib.loads(Path(path).read_text()))
+        except FileNotFoundError:
+            raise ValueError(f"config file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path}: malformed TOML: {exc}") from None
+    for item in sets:
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ValueError(f"--set takes key=value, got {item!r}")
+        updates[key.strip()] = value.strip()
+    typed = {}
+    for key, value in updates.items():
+        if key not in fields:
+            raise ValueError(f"unknown training setting {key!r}; valid: {', '.join(fields)}")
+        default = getattr(base, key)
+        try:
+            if isinstance(default, bool):
+                typed[key] = value if isinstance(value, bool) else {"true": True, "false": False}[str(value).lower()]
+            elif isinstance(default, tuple):
+                typed[key] = tuple(int(v) for v in (value if isinstance(value, list) else str(value).split(",")))
+            elif isinstance(default, int):
+                typed[key] = int(value)
+            elif isinstance(default, float):
+                typed[key] = float(value)
+            else:
+                typed[key] = str(value)
+        except (KeyError, ValueError):
+            raise ValueError(f"training setting {key} must be a {type(default).__name__}, got {value!r}") from None
+    return dataclasses.replace(base, **typed)
+
+
 def saved_config(run_dir: Path) -> TrainConfig:
     """The configuration a run in `run_dir` was started with."""
     path = Path(run_dir) / CONFIG_FILE

@@ -96,3 +96,17 @@ def test_batched_vec_env_matches_dummy():
     assert b.get_attr("lesson") == [0, 5, 0]
     a.close()
     b.close()
+
+
+def test_settings_from_file_and_overrides(tmp_path):
+    from cranebench.training import config_with_overrides
+
+    path = tmp_path / "ppo.toml"
+    path.write_text("learning_rate = 3e-4\nnet_arch = [64, 64]\nenergy = true\n")
+    config = config_with_overrides(TrainConfig(), path, ["clip_range=0.2", "n_envs=4"])
+    assert (config.learning_rate, config.net_arch, config.energy) == (3e-4, (64, 64), True)
+    assert (config.clip_range, config.n_envs, config.gamma) == (0.2, 4, 0.995)
+    with pytest.raises(ValueError, match="unknown training setting 'lr'; valid: name, energy"):
+        config_with_overrides(TrainConfig(), sets=["lr=1"])
+    with pytest.raises(ValueError, match="must be a float, got 'fast'"):
+        config_with_overrides(TrainConfig(), sets=["learning_rate=fast"])
