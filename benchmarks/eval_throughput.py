@@ -11,7 +11,6 @@ import argparse
 import tempfile
 import time
 
-import numpy as np
 
 from cranebench.controllers import ScriptedController
 from cranebench.env import CraneGraspEnv

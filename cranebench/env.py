@@ -386,7 +386,7 @@ class CraneGraspEnv(gym.Env):
     # -- task logic ----------------------------------------------------------------------------
     def _check(self) -> str:
         """Termination reason after a time step, or '' to continue."""
-        m, d = self.model, self.data
+        d = self.data
         if d.warning.number.any() or not np.isfinite(d.qacc).all():
             return "unstable"
         if d.ncon:
@@ -422,7 +422,7 @@ class CraneGraspEnv(gym.Env):
            the claws' closed envelope: |y| <= 0.25 m and -0.80 m <= z <= -0.20 m in the grapple
            frame.
         """
-        m, d = self.model, self.data
+        d = self.data
         if d.qpos[self._joint_qpos[5]] > self.closed_q6_m:
             return False
         log_pos = d.xpos[self._log_body]

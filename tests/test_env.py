@@ -61,7 +61,6 @@ def test_start_state(env):
         obs, info = env.reset(seed=seed)
         q = obs[-FRAME_SIZE:][OBS_ACT_POS]
         assert np.all(np.abs(q - env.home_q) <= np.array([0.05, 0.02, 0.02, 0.05, 0.1, 0.02]) + 1e-6)
-        lo, hi = env.lessons[-1].area_m[:2], env.lessons[-1].area_m[2:]
         x, y, z = env.data.body("log").xpos
         area = env.lessons[-1].area_m
         assert area[0] <= x <= area[1] and area[2] <= y <= area[3]
