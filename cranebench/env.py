@@ -155,6 +155,7 @@ class CraneGraspEnv(gym.Env):
         self.kinematics = CraneKinematics(m)
         self._act_ids = np.array([m.actuator(a).id for a in ACTUATORS])
         self._joint_qpos = np.array([m.jnt_qposadr[m.actuator(a).trnid[0]] for a in ACTUATORS])
+        self._q4_dof = int(m.jnt_dofadr[m.actuator("q4").trnid[0]])
         self.speed_limit = m.actuator_ctrlrange[self._act_ids, 1].copy()
         self.force_limit = m.actuator_forcerange[self._act_ids, 1].copy()
         self.joint_range = np.array([m.joint(a).range for a in ACTUATORS])
@@ -457,7 +458,7 @@ class CraneGraspEnv(gym.Env):
         goal = d.xpos[self._log_body] + (0.0, 0.0, self.kinematics.hang_m)
         dist = float(np.linalg.norm(d.site_xpos[self._tip_site] - goal))
         prox = np.exp(-dist / SHAPING_LENGTH_M)
-        slow = 1.0 - min(abs(d.qvel[self.model.jnt_dofadr[self.model.actuator(3).trnid[0]]]) / self.speed_limit[3], 1.0)
+        slow = 1.0 - min(abs(d.qvel[self._q4_dof]) / self.speed_limit[3], 1.0)
         return self.shaping_weight * prox * (1.0 + slow) / 2.0
 
     def _yaw_error(self) -> float:
