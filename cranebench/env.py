@@ -36,7 +36,7 @@ ENCLOSE_MIN_COS = 0.5  # log axis within 60 deg of the claws' closing plane norm
 LIMIT_TOL = 0.005  # rad or m from a range limit counts as at the limit
 FORCE_SATURATION = 0.99  # fraction of the force limit that counts as maximum force
 # Shaping (paper, sec. III-D; scales are estimates).
-SHAPING_LENGTH_M = 2.0
+SHAPING_LENGTHS_M = (2.0, 0.3)  # a wide pull toward the log and a sharp peak at the grasp point
 ORIENT_TOL_RAD = np.radians(45.0)
 
 TERMINATIONS = ("success", "timeout", "bunk_collision", "limit_force", "unstable")
@@ -73,7 +73,7 @@ class CraneGraspEnv(gym.Env):
     - success: `success_reward`, divided by `1 + E / energy_scale_J` when `energy=True`, where E
       is the q1-q4 work up to grasp initiation; the episode then terminates;
     - shaping, every agent step: `shaping_weight * p * (1 + s) / 2` with proximity
-      `p = exp(-d / 2 m)`, d the boom tip's distance from the point above the log where a
+      `p = (exp(-d / 2 m) + exp(-d / 0.3 m)) / 2`, d the boom tip's distance from the point above the log where a
       centred grasp puts it, and `s = 1 - |q4 speed| / q4 limit`; zero while q4 is at a range limit
       or the grapple's yaw is more than 45 deg from the log's;
     - failure terminations (bunk collision, maximum force at a q1-q3 range limit, instability)
@@ -457,7 +457,7 @@ class CraneGraspEnv(gym.Env):
             return 0.0
         goal = d.xpos[self._log_body] + (0.0, 0.0, self.kinematics.hang_m)
         dist = float(np.linalg.norm(d.site_xpos[self._tip_site] - goal))
-        prox = np.exp(-dist / SHAPING_LENGTH_M)
+        prox = 0.5 * (np.exp(-dist / SHAPING_LENGTHS_M[0]) + np.exp(-dist / SHAPING_LENGTHS_M[1]))
         slow = 1.0 - min(abs(d.qvel[self._q4_dof]) / self.speed_limit[3], 1.0)
         return self.shaping_weight * prox * (1.0 + slow) / 2.0
 
