@@ -4,7 +4,7 @@ An artificial plane carries the log. Lessons 0-3 keep it just beneath the grappl
 above the bunk stakes, and each later lesson lowers it by 0.1 m, until it merges with the ground
 in the last lesson, which is the full task. Meanwhile the log area grows from a patch under the
 grapple and moves out to the full task's area beside the vehicle (paper Fig. 1, red to blue) by
-a tenth of the way per lesson, so it is clear of the bunk before the plane sinks below the stake
+6% of the way per lesson, so it is clear of the bunk before the plane sinks below the stake
 tops, and the grapple's reach at each height covers it.
 """
 
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 TASK_AREA_M = (-2.5, 0.5, -5.2, -3.4)  # x_lo, x_hi, y_lo, y_hi (estimate; paper Fig. 1)
 TASK_YAW_RAD = (-math.pi / 3, math.pi / 3)  # log yaw about the vehicle x axis (estimate)
 EXPANDING_LESSONS = 4  # lessons 0-3 keep the start height (paper, sec. III-D)
-AREA_STEP = 0.1  # fraction of the way from the start patch to the task area per lesson (estimate)
+AREA_STEP = 0.06  # fraction of the way from the start patch to the task area per lesson (estimate)
 PLANE_STEP_M = 0.1  # plane drop between later lessons (paper, sec. III-D)
 START_HALF_SIZE_M = 0.1  # half-size of the lesson-0 patch under the grapple (estimate)
 START_YAW_HALF_RAD = math.radians(5.0)  # half-range of the lesson-0 yaw about the grapple's (estimate)

@@ -20,7 +20,7 @@ RATE_LIMIT_FRACTION = 1 / 30  # max change of a target speed per time step (pape
 LOG_RADIUS_M = 0.08  # paper, sec. III-B
 LOG_MASS_KG = 50.0  # paper, sec. III-B
 # Home pose: the boom tip above the middle of the load bunk (paper, sec. III-B; geometry estimate).
-HOME_TIP_M = np.array([-4.4, 0.0, 4.7])  # between the mid and rear bolsters
+HOME_TIP_M = np.array([-4.4, 0.0, 5.2])  # between the mid and rear bolsters
 HOME_Q4_M = 0.1
 HOME_Q6_M = 0.12  # claws half open, as an operator carries the grapple
 START_BELOW_GRASP_M = 0.10  # lesson 0: log centre this far below the start grapple's grasp centre
