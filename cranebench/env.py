@@ -17,10 +17,10 @@ TIME_STEP_S = 0.02  # control time step (paper, sec. III-C)
 ACTION_REPEAT = 2  # the agent acts every other time step (paper, sec. III-C)
 MAX_TIME_STEPS = 2000  # episode length (paper, sec. III-C)
 RATE_LIMIT_FRACTION = 1 / 30  # max change of a target speed per time step (paper, sec. III-C)
-LOG_RADIUS_M = 0.08  # paper, sec. III-B
-LOG_MASS_KG = 50.0  # paper, sec. III-B
-# Home pose: the boom tip above the middle of the load bunk (paper, sec. III-B; geometry estimate).
-HOME_TIP_M = np.array([-4.4, 0.0, 5.2])  # between the mid and rear bolsters
+LOG_RADIUS_M = 0.08  # paper, sec. III-B; the model's log geom has it, and a test keeps them equal
+# Home pose: the grapple above the load bunk (paper, sec. III-B), between its mid and rear
+# bolsters so the open claws clear the stakes, high enough to swing out above them (estimate).
+HOME_TIP_M = np.array([-4.4, 0.0, 5.2])
 HOME_Q4_M = 0.1
 HOME_Q6_M = 0.12  # claws half open, as an operator carries the grapple
 START_BELOW_GRASP_M = 0.10  # lesson 0: log centre this far below the start grapple's grasp centre

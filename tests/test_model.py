@@ -2,7 +2,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from cranebench.env import CraneGraspEnv
+from cranebench.env import LOG_RADIUS_M, CraneGraspEnv
 from cranebench.model import CraneKinematics, crane_mass_kg, load_model, subtree_bodies
 
 
@@ -36,7 +36,7 @@ def test_reach_is_seven_metres(model):
 
 def test_log_dimensions(model):
     log = model.geom("log")
-    assert log.size[0] == pytest.approx(0.08)
+    assert log.size[0] == pytest.approx(0.08) == LOG_RADIUS_M
     assert 2 * log.size[1] == pytest.approx(3.0)
     assert model.body("log").mass[0] == pytest.approx(50.0)
     short = CraneGraspEnv(log_length_m=1.5).model
