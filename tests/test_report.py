@@ -123,3 +123,17 @@ def test_missing_or_empty_store_gets_one_line(tmp_path):
     result = CliRunner().invoke(app, ["report", "--results", str(tmp_path / "empty"), "--out", str(tmp_path / "o")])
     assert result.exit_code == 2 and "holds no finished evaluation" in result.output
     assert "Traceback" not in result.output
+
+
+def test_suite_evaluates_every_preset_and_reports(tmp_path):
+    from cranebench.cli import PAPER_PRESETS
+
+    result = CliRunner().invoke(app, ["suite", "--episodes", "2", "--workers", "1", "--results", str(tmp_path / "r"),
+                                      "--out", str(tmp_path / "rep"), "--policies-dir", str(tmp_path / "none")])
+    assert result.exit_code == 0, result.output
+    runs = sorted((tmp_path / "r" / "scripted").glob("*/seed0/episodes.parquet"))
+    assert len(runs) == len(PAPER_PRESETS)
+    md = (tmp_path / "rep" / "report.md").read_text()
+    for preset in PAPER_PRESETS[1:]:
+        assert f"| scripted | {preset} | 2 |" in md
+    assert (tmp_path / "rep" / "report.pdf").stat().st_size > 10_000
