@@ -137,3 +137,17 @@ def test_suite_evaluates_every_preset_and_reports(tmp_path):
     for preset in PAPER_PRESETS[1:]:
         assert f"| scripted | {preset} | 2 |" in md
     assert (tmp_path / "rep" / "report.pdf").stat().st_size > 10_000
+
+
+def test_render_writes_an_animated_gif(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "clip.gif"
+    result = CliRunner().invoke(app, ["render", "scripted", "--out", str(out), "--width", "96", "--height", "72",
+                                      "--fps", "5"])
+    assert result.exit_code == 0, result.output
+    assert "episode 0: success" in result.output
+    with Image.open(out) as gif:
+        assert gif.n_frames > 20 and gif.size == (96, 72)
+    bad = CliRunner().invoke(app, ["render", "scripted", "--fps", "0", "--out", str(out)])
+    assert bad.exit_code == 2 and "--fps must be a positive integer, got 0" in bad.output
