@@ -109,7 +109,7 @@ class ScriptedController:
         else:
             if self.stage == TRANSIT:
                 tip = np.array([log[0], log[1], max(SAFE_TIP_Z_M, log[2] + hang + HOVER_M)])
-            elif self.stage in (HOVER,):
+            elif self.stage == HOVER:
                 tip = np.array([log[0], log[1], log[2] + hang + HOVER_M])
             elif self.stage == DESCEND:
                 tip = np.array([log[0], log[1], log[2] + hang + GRASP_RISE_M])
