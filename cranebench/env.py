@@ -42,12 +42,15 @@ ORIENT_TOL_RAD = np.radians(45.0)
 TERMINATIONS = ("success", "timeout", "bunk_collision", "limit_force", "unstable")
 
 # Layout of one observation frame.
-FRAME_SIZE = 25
+FRAME_SIZE = 30
 OBS_LOG_POS = slice(0, 3)
 OBS_LOG_QUAT = slice(3, 7)
 OBS_ACT_POS = slice(7, 13)
 OBS_ACT_VEL = slice(13, 19)
 OBS_ACT_FORCE = slice(19, 25)
+OBS_TIP_TO_GOAL = slice(25, 28)
+OBS_YAW_ERROR = slice(28, 30)
+_BASE_FRAME = 25
 
 
 class CraneGraspEnv(gym.Env):
@@ -62,12 +65,17 @@ class CraneGraspEnv(gym.Env):
     time step. The agent acts every other time step (40 ms).
 
     ## Observation space
-    `Box(-inf, inf, (n_stack * 25,))`: the last `n_stack` frames, oldest first. A frame is
+    `Box(-inf, inf, (n_stack * 30,))`: the last `n_stack` frames, oldest first. A frame is
     | 0-2   | log centre position in the vehicle frame (m) |
     | 3-6   | log orientation quaternion in the vehicle frame (w >= 0) |
     | 7-12  | actuator positions q1..q6 (rad or m) |
     | 13-18 | actuator speeds (rad/s or m/s) |
     | 19-24 | actuator force or torque, as a fraction of its limit |
+    | 25-27 | boom tip minus the grasp point above the observed log, vehicle frame (m) |
+    | 28-29 | sin and cos of twice the grapple's yaw minus the observed log's yaw |
+    Columns 0-24 are the paper's observation (sec. III-C). Columns 25-29 are functions of them
+    (the crane's forward kinematics), computed after any observation perturbation, so they carry
+    no information the paper's agent lacked; they spare the network learning the kinematics.
 
     ## Rewards
     - success: `success_reward`, divided by `1 + E / energy_scale_J` when `energy=True`, where E
@@ -476,17 +484,27 @@ class CraneGraspEnv(gym.Env):
         vrot = d.xmat[self._vehicle_body].reshape(3, 3)
         log_pos = vrot.T @ (d.xpos[self._log_body] - vpos)
         vq = d.xquat[self._vehicle_body]
+        vq_inv = np.array([vq[0], -vq[1], -vq[2], -vq[3]])
         quat = np.empty(4)
-        mujoco.mju_mulQuat(quat, np.array([vq[0], -vq[1], -vq[2], -vq[3]]), d.xquat[self._log_body])
+        mujoco.mju_mulQuat(quat, vq_inv, d.xquat[self._log_body])
         if quat[0] < 0:
             quat = -quat
         ids = self._act_ids
-        frame = np.concatenate([
+        frame = np.empty(FRAME_SIZE)
+        frame[:_BASE_FRAME] = np.concatenate([
             log_pos, quat, d.actuator_length[ids], d.actuator_velocity[ids],
             d.actuator_force[ids] / self.force_limit,
         ])
         for p in self.perturbations:
             p.observe(self, frame, self._perturb_rng)
+        # Derived features, from the observed (possibly perturbed) log pose.
+        tip = vrot.T @ (d.site_xpos[self._tip_site] - vpos)
+        frame[OBS_TIP_TO_GOAL] = tip - frame[OBS_LOG_POS] - (0.0, 0.0, self.kinematics.hang_m)
+        q = frame[OBS_LOG_QUAT]
+        log_yaw = np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+        gx = vrot.T @ d.xmat[self._grapple_body].reshape(3, 3)[:, 0]
+        delta = 2.0 * (np.arctan2(gx[1], gx[0]) - log_yaw)
+        frame[OBS_YAW_ERROR] = (np.sin(delta), np.cos(delta))
         return frame.astype(np.float32)
 
     @property

@@ -24,6 +24,7 @@ CONFIG_FILE = "config.json"
 LOG_FILE = "train_log.csv"
 META_FILE = "metadata.json"
 STATE_FILE = "checkpoint.json"
+DEMO_FILE = "demonstrations.json"
 LOG_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_return", "lesson",
                "plane_height_m", "mean_energy_J", "limit_force_rate", "bunk_collision_rate", "timeout_rate")
 
@@ -54,6 +55,12 @@ class TrainConfig:
     advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
     advance_window: int = 20
     start_lesson: int = 0
+    target_kl: float = 0.0  # stop a PPO update's epochs early past this KL divergence (0: never)
+    # Demonstration-initialized runs (`cranebench.demonstrations`; not in the paper):
+    init: str = "none"  # "none": random weights; "scripted": behaviour-clone the scripted controller first
+    demo_episodes: int = 600
+    bc_epochs: int = 40
+    value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
     checkpoint_every: int = 200_000
     vec_env: str = "dummy"  # "dummy" (one process), "batched" (envs packed into `workers` processes) or "subproc"
     workers: int = 2  # processes of the batched vec env
@@ -70,6 +77,11 @@ class TrainConfig:
             (self.vec_env in ("batched", "subproc", "dummy"),
              f"vec_env must be 'batched', 'subproc' or 'dummy', got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
+            (self.init in ("none", "scripted"), f"init must be 'none' or 'scripted', got {self.init!r}"),
+            (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
+            (self.target_kl >= 0, f"target_kl must be 0 (off) or positive, got {self.target_kl}"),
+            (self.value_warmup_rollouts >= 0,
+             f"value_warmup_rollouts must not be negative, got {self.value_warmup_rollouts}"),
             (self.name and "/" not in self.name, f"name must be a plain folder name, got {self.name!r}"),
         ]
         for ok, message in checks:
@@ -172,6 +184,14 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
                 self.next_checkpoint += config.checkpoint_every
                 save_checkpoint(self.model, run_dir, self.state())
             return True
+
+        def _on_rollout_start(self) -> None:
+            # Value warm-up: hold the policy while the critic learns the cloned policy's returns.
+            hold = self.num_timesteps < config.value_warmup_rollouts * config.n_steps * config.n_envs
+            policy = self.model.policy
+            for p in (*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(),
+                      policy.log_std):
+                p.requires_grad_(not hold)
 
         def _on_rollout_end(self) -> None:
             now = time.time()
@@ -327,9 +347,11 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
             n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
             gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
             ent_coef=config.ent_coef, seed=config.seed, device=config.device, verbose=0,
-            policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU,
+            target_kl=config.target_kl or None, policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU,
                            "log_std_init": config.log_std_init},
         )
+        if config.init == "scripted":
+            _clone_scripted(config, model, venv, state["lesson"], run_dir)
     callback = curriculum_callback(config, run_dir, state)
     interrupted = False
 
@@ -358,6 +380,20 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
     if interrupted:
         raise KeyboardInterrupt
     return run_dir
+
+
+def _clone_scripted(config: TrainConfig, model, venv, lesson: int, run_dir: Path) -> None:
+    from cranebench import demonstrations
+
+    t0 = time.time()
+    demos = demonstrations.collect(config.env_kwargs(), lesson, config.demo_episodes, config.seed)
+    demonstrations.fit_normalizer(venv, demos)
+    mse = demonstrations.behaviour_clone(model, venv, demos, config.bc_epochs, config.seed)
+    _write_json(run_dir / DEMO_FILE, {
+        "episodes": demos.episodes, "expert_successes": demos.successes, "samples": len(demos.obs),
+        "noise_levels": demonstrations.NOISE_LEVELS, "bc_epochs": config.bc_epochs, "final_mse": mse,
+        "lesson": lesson, "wall_time_s": time.time() - t0,
+    })
 
 
 def train_or_resume(config: TrainConfig, policies_dir: Path = POLICIES_DIR, command: str | None = None) -> Path:

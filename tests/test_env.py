@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import cranebench
-from cranebench.env import (ACTION_REPEAT, FRAME_SIZE, MAX_TIME_STEPS, OBS_ACT_POS, OBS_LOG_POS,
+from cranebench.env import (ACTION_REPEAT, FRAME_SIZE, MAX_TIME_STEPS, OBS_ACT_POS, OBS_LOG_POS, OBS_TIP_TO_GOAL, OBS_YAW_ERROR,
                             RATE_LIMIT_FRACTION, TIME_STEP_S, CraneGraspEnv)
 
 
@@ -51,6 +51,11 @@ def test_observation_layout(env):
     np.testing.assert_allclose(frame[OBS_LOG_POS], env.data.body("log").xpos, atol=1e-6)
     q = [env.data.joint(f"q{i}").qpos[0] for i in range(1, 7)]
     np.testing.assert_allclose(frame[OBS_ACT_POS], q, atol=1e-6)
+    # Derived features: boom tip minus the grasp point above the log, and the doubled yaw error.
+    goal = env.data.body("log").xpos + (0.0, 0.0, env.kinematics.hang_m)
+    np.testing.assert_allclose(frame[OBS_TIP_TO_GOAL], env.data.site("boom_tip").xpos - goal, atol=1e-5)
+    assert frame[OBS_YAW_ERROR][1] == pytest.approx(np.cos(2 * env._yaw_error()), abs=1e-5)
+    assert np.hypot(*frame[OBS_YAW_ERROR]) == pytest.approx(1.0, abs=1e-5)
     obs2, *_ = env.step(np.zeros(6))
     # The stack shifts by one frame per agent step.
     np.testing.assert_array_equal(obs2[:-FRAME_SIZE], obs[FRAME_SIZE:])

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from cranebench.env import FRAME_SIZE, OBS_LOG_POS, OBS_LOG_QUAT, CraneGraspEnv
+from cranebench.env import FRAME_SIZE, OBS_LOG_POS, OBS_LOG_QUAT, OBS_TIP_TO_GOAL, CraneGraspEnv
 from cranebench.model import crane_mass_kg
 from cranebench.perturbations import (KINDS, Mass, PerturbationError, Slope, parse_spec, parse_sweep,
                                       presets)
@@ -65,6 +65,10 @@ def test_position_noise_lies_on_the_sphere(preset, radius):
             seen = obs[-FRAME_SIZE:][OBS_LOG_POS]
             offset = seen - true
             assert np.linalg.norm(offset) == pytest.approx(radius, abs=1e-6)
+            # The tip-to-grasp-point feature is computed from the observed log, so shares the error.
+            goal = true + (0.0, 0.0, env.kinematics.hang_m)
+            true_rel = env.data.site("boom_tip").xpos - goal
+            np.testing.assert_allclose(obs[-FRAME_SIZE:][OBS_TIP_TO_GOAL], true_rel - offset, atol=1e-5)
             obs, *_ = env.step(np.zeros(6))
         offsets.append(offset)
     # One direction per episode, a different one for another episode.

@@ -110,3 +110,24 @@ def test_settings_from_file_and_overrides(tmp_path):
         config_with_overrides(TrainConfig(), sets=["lr=1"])
     with pytest.raises(ValueError, match="must be a float, got 'fast'"):
         config_with_overrides(TrainConfig(), sets=["learning_rate=fast"])
+
+
+def test_scripted_init_clones_the_controller(tmp_path):
+    """`init=scripted`: the policy starts from a least-squares clone of the scripted controller."""
+    from cranebench.demonstrations import collect
+
+    config = TrainConfig(name="di", steps=128, init="scripted", demo_episodes=8, bc_epochs=40,
+                         start_lesson=41, value_warmup_rollouts=1, **{**TINY, "net_arch": (64, 64)})
+    run = train(config, policies_dir=tmp_path)
+    demo = json.loads((run / "demonstrations.json").read_text())
+    assert demo["episodes"] == 8 and demo["samples"] > 300 and demo["lesson"] == 41
+    assert demo["final_mse"] < 0.02  # labels in [-1, 1]: a clone, not a random net (about 0.3)
+    # The saved policy acts like the controller on states it never saw (other seeds), with the
+    # warm-up rollout leaving the cloned actor untouched.
+    actor = BatchActor(resolve(str(run)))
+    held_out = collect(config.env_kwargs(), 41, 1, seed=7)
+    pred = np.clip(actor.act(list(range(len(held_out.obs))), held_out.obs), -1, 1)
+    mse, power = float(np.mean((pred - held_out.actions) ** 2)), float(np.mean(held_out.actions ** 2))
+    assert mse < 0.3 * power
+    # The warm-up rollout trained the critic only: the policy's std is still the initial one.
+    np.testing.assert_allclose(actor.model.policy.log_std.detach().numpy(), config.log_std_init)

@@ -1,0 +1,94 @@
+"""Demonstration-initialized training: behaviour cloning of the scripted controller.
+
+`cranebench train --set init=scripted` starts PPO from a policy that imitates
+`cranebench.controllers.ScriptedController` instead of from random weights. The demonstrations
+are rolled out with noise on the executed actions while the recorded labels stay the
+controller's own (DART, Laskey et al. 2017), so the clone also sees, and learns to recover from,
+states slightly off the controller's path. PPO then fine-tunes the clone on the task's own reward.
+
+This departs from the paper, which trains from scratch through the curriculum to avoid the bias
+of analytic motion control (sec. III-D); runs that use it say so in their config (`init`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+NOISE_LEVELS = (0.0, 0.15, 0.3)  # std of the executed-action noise, cycled over episodes
+
+
+@dataclass
+class Demonstrations:
+    obs: np.ndarray  # (n, obs_dim) raw stacked observations
+    actions: np.ndarray  # (n, 6) the controller's clean actions
+    episodes: int
+    successes: int
+
+
+def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int) -> Demonstrations:
+    """Roll out the scripted controller for `episodes` seeded episodes, with DART noise."""
+    from cranebench.controllers import ScriptedController
+    from cranebench.env import CraneGraspEnv
+
+    env = CraneGraspEnv(lesson=lesson, **env_kwargs)
+    expert = ScriptedController(env.model)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDE70]))
+    obs_rows, act_rows, successes = [], [], 0
+    for k in range(episodes):
+        sigma = NOISE_LEVELS[k % len(NOISE_LEVELS)]
+        obs, _ = env.reset(seed=seed * 100_003 + k)
+        expert.reset()
+        done = False
+        while not done:
+            label = expert.predict(obs)
+            obs_rows.append(obs)
+            act_rows.append(label)
+            executed = np.clip(label + rng.normal(0.0, sigma, label.shape), -1.0, 1.0) if sigma else label
+            obs, _, terminated, truncated, info = env.step(executed)
+            done = terminated or truncated
+        successes += bool(info["success"])
+    env.close()
+    return Demonstrations(np.asarray(obs_rows, np.float32), np.asarray(act_rows, np.float32), episodes, successes)
+
+
+def fit_normalizer(venv, demos: Demonstrations) -> None:
+    """Start a VecNormalize's observation statistics from the demonstrations."""
+    rms = venv.obs_rms
+    rms.mean = demos.obs.mean(axis=0).astype(np.float64)
+    rms.var = demos.obs.var(axis=0).astype(np.float64)
+    rms.count = float(len(demos.obs))
+
+
+def behaviour_clone(model, venv, demos: Demonstrations, epochs: int, seed: int,
+                    lr: float = 1e-3, batch_size: int = 512) -> float:
+    """Fit the policy's mean action to the labels by least squares; returns the final MSE."""
+    import torch
+
+    policy = model.policy
+    obs = torch.as_tensor(venv.normalize_obs(demos.obs), dtype=torch.float32)
+    target = torch.as_tensor(demos.actions, dtype=torch.float32)
+    params = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+    optimizer = torch.optim.Adam(params, lr=lr)
+    generator = torch.Generator().manual_seed(seed)
+    policy.set_training_mode(True)
+    n = len(obs)
+    loss_sum = 0.0
+    for epoch in range(epochs):
+        order = torch.randperm(n, generator=generator)
+        loss_sum, batches = 0.0, 0
+        for start in range(0, n, batch_size):
+            idx = order[start:start + batch_size]
+            latent = policy.mlp_extractor.forward_actor(policy.extract_features(obs[idx]))
+            loss = torch.nn.functional.mse_loss(policy.action_net(latent), target[idx])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            loss_sum += loss.item()
+            batches += 1
+        loss_sum /= batches
+        for group in optimizer.param_groups:  # cosine decay to a tenth
+            group["lr"] = lr * (0.55 + 0.45 * np.cos(np.pi * (epoch + 1) / epochs))
+    policy.set_training_mode(False)
+    return loss_sum
