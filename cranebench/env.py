@@ -187,7 +187,8 @@ class CraneGraspEnv(gym.Env):
         self._is_claw_l = np.isin(geom_body, [m.body("claw_left").id])
         self._is_support = np.zeros(m.ngeom, bool)
         self._is_support[[m.geom("ground").id, self._plane_geom]] = True
-        self._claw_mask = 16  # collision bit of the claws (forwarder.xml)
+        # The claws' collision bits (forwarder.xml): the plane collides with them from a lesson on.
+        self._claw_mask = int(np.bitwise_or.reduce(m.geom_contype[self._is_claw_r | self._is_claw_l]))
 
         self._obstacles = self._vehicle_footprints()
         self.closed_q6_m = self._closed_q6()

@@ -109,15 +109,35 @@ def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path
         n, k = len(r), int(r["success"].sum())
         ok = r[r["success"]]
         energy = float(ok["energy_q1_q4_J"].mean()) if k else math.nan
-        steps = _training_meta(policies_dir, name).get("steps")
+        meta = _training_meta(policies_dir, name)
+        steps = meta.get("steps")
+        if steps and meta.get("demo_samples"):
+            steps = f"{steps:,} + {meta['demo_samples']:,} demo"
         paper = PAPER_PERFORMANCE.get(name)
         rows.append([name, n, _pct(k / n), _ci(*wilson_interval(k, n)),
                      f"{ok['cycle_time_s'].mean():.2f}" if k else "-",
                      f"{energy / ref_energy:.2f}" if k and ref_energy == ref_energy else "-",
                      f"{energy / 1e3:.1f}" if k else "-",
-                     f"{steps:,}" if steps else "-",
+                     (steps if isinstance(steps, str) else f"{steps:,}") if steps else "-",
                      " / ".join(str(v) for v in paper) if paper else "-"])
     return header, rows
+
+
+def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
+    """One line per trained policy: how it started, its reward, seed and budget."""
+    lines = []
+    for name in names:
+        cfg_path = policies_dir / name / "config.json"
+        if not cfg_path.exists():
+            continue
+        cfg = json.loads(cfg_path.read_text())["config"]
+        meta = _training_meta(policies_dir, name)
+        start = ("behaviour clone of the scripted controller, then PPO on the full task"
+                 if cfg.get("init") == "scripted" else f"PPO from random weights, curriculum from lesson {cfg.get('start_lesson', 0)}")
+        reward = "energy-scaled success reward" if cfg.get("energy") else "no energy term"
+        budget = f"{meta['steps']:,} PPO steps in {meta['wall_time_s'] / 60:.0f} min" if meta else "no metadata"
+        lines.append(f"{name}: {start}; {reward}; seed {cfg.get('seed')}; {budget}")
+    return lines
 
 
 def sensitivity_rows(evals: list[Evaluation]) -> tuple[list[str], list[list[str]]]:
@@ -385,6 +405,9 @@ def build_report(results: Path, out: Path, fmt: str = "both", reference: str = "
 
     md += ["## 1. Performance (paper Table I)", ""]
     md += [_table(*performance_rows(evals, reference, policies_dir)), ""]
+    origins = training_origins(policies_dir, policies)
+    if origins:
+        md += ["How each learned policy was trained:", ""] + [f"- {line}" for line in origins] + [""]
     md += ["## 2. Sensitivity (paper sec. IV-B)", ""]
     header, rows = sensitivity_rows(evals)
     md += [_table(header, rows) if rows else "No perturbed evaluations in the store.", ""]

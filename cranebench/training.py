@@ -374,12 +374,18 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
             "steps": final["steps"], "wall_time_s": final["wall_time_s"], "episodes": final["episodes"],
             "final_lesson": final["lesson"], "n_lessons": final["n_lessons"],
             "finished": not interrupted and final["steps"] >= config.steps,
-            "version": __version__, "energy": config.energy, "seed": config.seed,
+            "version": __version__, "energy": config.energy, "seed": config.seed, "init": config.init,
+            "demo_samples": _demo_samples(run_dir),
         })
         venv.close()
     if interrupted:
         raise KeyboardInterrupt
     return run_dir
+
+
+def _demo_samples(run_dir: Path) -> int:
+    path = run_dir / DEMO_FILE
+    return int(json.loads(path.read_text())["samples"]) if path.exists() else 0
 
 
 def _clone_scripted(config: TrainConfig, model, venv, lesson: int, run_dir: Path) -> None:

@@ -151,3 +151,26 @@ def test_render_writes_an_animated_gif(tmp_path):
         assert gif.n_frames > 20 and gif.size == (96, 72)
     bad = CliRunner().invoke(app, ["render", "scripted", "--fps", "0", "--out", str(out)])
     assert bad.exit_code == 2 and "--fps must be a positive integer, got 0" in bad.output
+
+
+def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_path, store):
+    from cranebench.report import load_store, performance_rows, training_origins
+
+    frames, out, _ = store
+    for name, init, energy in (("A", "scripted", False), ("B", "none", True)):
+        run = tmp_path / name
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({"config": {"init": init, "energy": energy, "seed": 3,
+                                                                "start_lesson": 0}}))
+        (run / "metadata.json").write_text(json.dumps({"steps": 2_000_000, "wall_time_s": 1200.0,
+                                                       "demo_samples": 170_000 if init == "scripted" else 0}))
+    lines = training_origins(tmp_path, ["A", "B", "scripted"])
+    assert lines == [
+        "A: behaviour clone of the scripted controller, then PPO on the full task; no energy term; seed 3; "
+        "2,000,000 PPO steps in 20 min",
+        "B: PPO from random weights, curriculum from lesson 0; energy-scaled success reward; seed 3; "
+        "2,000,000 PPO steps in 20 min",
+    ]
+    header, rows = performance_rows(load_store(out.parent), "A", tmp_path)
+    steps = {r[0]: r[header.index("training steps")] for r in rows}
+    assert steps == {"A": "2,000,000 + 170,000 demo", "B": "2,000,000"}
