@@ -241,6 +241,22 @@ def report(
 
 
 @app.command()
+def curves(
+    runs: Annotated[list[Path], typer.Argument(help="Training run folders, each with train_log.csv (e.g. policies/A).")],
+    out: Annotated[Path, typer.Option(help="Output PNG.")] = Path("learning_curves.png"),
+) -> None:
+    """Plot success rate and curriculum plane height against steps for training runs."""
+    from cranebench.report import fig_learning_runs
+
+    missing = [str(r) for r in runs if not (r / "train_log.csv").exists()]
+    if missing:
+        _fail(f"no train_log.csv in {', '.join(missing)}; give training run folders such as policies/A")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig_learning_runs(runs, out)
+    console.print(f"wrote {out}")
+
+
+@app.command()
 def suite(
     episodes: Annotated[int, typer.Option(help="Episodes per policy and condition (1000 is paper grade).")] = 100,
     seed: Annotated[int, typer.Option(help="Base seed, shared by every condition (paired episodes).")] = 0,

@@ -250,14 +250,27 @@ def fig_tip_profiles(evals, path: Path, policies: list[str]) -> bool:
 
 
 def fig_learning(policies_dir: Path, names: list[str], path: Path) -> bool:
+    """Success and plane height against steps, mean and range over the runs of each reward."""
+    return fig_learning_runs([Path(policies_dir) / n for n in names], path, group_by="energy")
+
+
+def fig_learning_runs(runs: list[Path], path: Path, group_by: str = "run") -> bool:
+    """Learning curves of training run folders (each with train_log.csv and config.json).
+
+    `group_by="energy"` pools the runs with and without the energy term (mean and range over
+    seeds); `"run"` draws every run on its own.
+    """
     plt = _plt()
     logs = {}
-    for name in names:
-        log = policies_dir / name / "train_log.csv"
-        cfg = policies_dir / name / "config.json"
-        if log.exists():
+    for run in runs:
+        log, cfg = Path(run) / "train_log.csv", Path(run) / "config.json"
+        if not log.exists():
+            continue
+        if group_by == "energy":
             group = "energy" if cfg.exists() and json.loads(cfg.read_text())["config"].get("energy") else "no energy"
-            logs.setdefault(group, []).append((name, pd.read_csv(log)))
+        else:
+            group = Path(run).name
+        logs.setdefault(group, []).append((Path(run).name, pd.read_csv(log)))
     if not logs:
         return False
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -265,7 +278,7 @@ def fig_learning(policies_dir: Path, names: list[str], path: Path) -> bool:
         grid = np.linspace(0, min(r["steps"].max() for _, r in runs), 200)
         succ = np.array([np.interp(grid, r["steps"], r["success_rate"]) for _, r in runs])
         plane = np.array([np.interp(grid, r["steps"], r["plane_height_m"]) for _, r in runs])
-        label = f"{group}: {', '.join(n for n, _ in runs)}"
+        label = f"{group}: {', '.join(n for n, _ in runs)}" if group_by == "energy" else group
         ax1.plot(grid, succ.mean(axis=0), color=f"C{i}", label=label)
         ax2.plot(grid, plane.mean(axis=0), color=f"C{i}", label=label)
         if len(runs) > 1:

@@ -174,3 +174,16 @@ def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_pat
     header, rows = performance_rows(load_store(out.parent), "A", tmp_path)
     steps = {r[0]: r[header.index("training steps")] for r in rows}
     assert steps == {"A": "2,000,000 + 170,000 demo", "B": "2,000,000"}
+
+
+def test_curves_plots_run_folders_and_rejects_a_folder_without_a_log(tmp_path):
+    run = tmp_path / "A"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"config": {"energy": False}}))
+    pd.DataFrame({"steps": [0, 1000, 2000], "success_rate": [0.0, 0.2, 0.5],
+                  "plane_height_m": [3.8, 3.7, 3.6]}).to_csv(run / "train_log.csv", index=False)
+    out = tmp_path / "curves.png"
+    result = CliRunner().invoke(app, ["curves", str(run), "--out", str(out)])
+    assert result.exit_code == 0 and out.stat().st_size > 1000
+    result = CliRunner().invoke(app, ["curves", str(run), str(tmp_path / "none")])
+    assert result.exit_code == 2 and "no train_log.csv" in result.output and "Traceback" not in result.output
