@@ -22,6 +22,10 @@ MODEL_FILE = "model.zip"
 NORM_FILE = "vecnormalize.pkl"
 CONFIG_FILE = "config.json"
 LOG_FILE = "train_log.csv"
+EVAL_FILE = "eval_log.csv"
+BEST_DIR = "best"
+EVAL_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_cycle_time_s", "mean_energy_J")
+EVAL_SEED = 900_000  # evaluation episodes use seeds EVAL_SEED + i, the same at every checkpoint
 META_FILE = "metadata.json"
 STATE_FILE = "checkpoint.json"
 DEMO_FILE = "demonstrations.json"
@@ -61,6 +65,9 @@ class TrainConfig:
     demo_episodes: int = 600
     bc_epochs: int = 40
     value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
+    # Deterministic evaluation on the full task (3 m log on the ground) at every checkpoint;
+    # the best checkpoint so far is kept in `best/`. 0 episodes: off.
+    eval_episodes: int = 0
     checkpoint_every: int = 200_000
     vec_env: str = "dummy"  # "dummy" (one process), "batched" (envs packed into `workers` processes) or "subproc"
     workers: int = 2  # processes of the batched vec env
@@ -79,6 +86,7 @@ class TrainConfig:
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.init in ("none", "scripted"), f"init must be 'none' or 'scripted', got {self.init!r}"),
             (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
+            (self.eval_episodes >= 0, f"eval_episodes must not be negative, got {self.eval_episodes}"),
             (self.target_kl >= 0, f"target_kl must be 0 (off) or positive, got {self.target_kl}"),
             (self.value_warmup_rollouts >= 0,
              f"value_warmup_rollouts must not be negative, got {self.value_warmup_rollouts}"),
@@ -183,7 +191,24 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
             if self.num_timesteps >= self.next_checkpoint:
                 self.next_checkpoint += config.checkpoint_every
                 save_checkpoint(self.model, run_dir, self.state())
+                if config.eval_episodes:
+                    self._evaluate()
             return True
+
+        def _evaluate(self) -> None:
+            """Deterministic episodes on the full task; keep the best checkpoint in best/."""
+            result = evaluate_deterministic(self.model, self.training_env, config, config.eval_episodes)
+            with open(run_dir / EVAL_FILE, "a", newline="") as f:
+                csv.writer(f).writerow([int(self.num_timesteps), f"{time.time() - self.wall0:.1f}",
+                                        result["episodes"], f"{result['success_rate']:.4f}",
+                                        f"{result['mean_cycle_time_s']:.3f}", f"{result['mean_energy_J']:.1f}"])
+            key = (result["success_rate"], -(result["mean_energy_J"] if config.energy else result["mean_cycle_time_s"]))
+            best = state.get("best_eval")
+            if best is None or key > tuple(best["key"]):
+                state["best_eval"] = {"key": list(key), "steps": int(self.num_timesteps), **result}
+                best_dir = run_dir / BEST_DIR
+                best_dir.mkdir(exist_ok=True)
+                save_checkpoint(self.model, best_dir, {**self.state(), "eval": result})
 
         def _on_rollout_start(self) -> None:
             # Value warm-up: hold the policy while the critic learns the cloned policy's returns.
@@ -225,9 +250,33 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
                 "success_rate": float(np.mean(self.recent)) if self.recent else 0.0,
                 "mean_return": float(np.mean(self.returns)) if self.returns else 0.0,
                 "mean_energy_J": float(np.mean(self.energies)) if self.energies else 0.0,
+                **({"best_eval": state["best_eval"]} if "best_eval" in state else {}),
             }
 
     return _Curriculum()
+
+
+def evaluate_deterministic(model, venv, config: TrainConfig, episodes: int) -> dict:
+    """Success, cycle time and energy of the deterministic policy on the full task (3 m log)."""
+    from cranebench.env import CraneGraspEnv
+
+    env = CraneGraspEnv(energy=config.energy, energy_scale_J=config.energy_scale_J, n_stack=config.n_stack)
+    successes, cycles, energies = 0, [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=EVAL_SEED + i)
+        done = False
+        while not done:
+            action, _ = model.predict(venv.normalize_obs(obs[None]), deterministic=True)
+            obs, _, terminated, truncated, info = env.step(action[0])
+            done = terminated or truncated
+        if info["success"]:
+            successes += 1
+            cycles.append(info["cycle_time_s"])
+            energies.append(info["energy_q1_q4_J"])
+    env.close()
+    return {"episodes": episodes, "success_rate": successes / episodes,
+            "mean_cycle_time_s": float(np.mean(cycles)) if cycles else 0.0,
+            "mean_energy_J": float(np.mean(energies)) if energies else 0.0}
 
 
 def save_checkpoint(model, run_dir: Path, state: dict) -> None:
@@ -331,6 +380,9 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
                  "plane_heights": [l.plane_height_m for l in lessons], "wall_time_s": 0.0}
         with open(run_dir / LOG_FILE, "w", newline="") as f:
             csv.writer(f).writerow(LOG_COLUMNS)
+        if config.eval_episodes:
+            with open(run_dir / EVAL_FILE, "w", newline="") as f:
+                csv.writer(f).writerow(EVAL_COLUMNS)
     _write_json(run_dir / CONFIG_FILE, {"config": dataclasses.asdict(config), "command": command,
                                         "version": __version__})
 

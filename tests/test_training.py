@@ -117,7 +117,7 @@ def test_scripted_init_clones_the_controller(tmp_path):
     from cranebench.demonstrations import collect
 
     config = TrainConfig(name="di", steps=128, init="scripted", demo_episodes=8, bc_epochs=40,
-                         start_lesson=41, value_warmup_rollouts=1, **{**TINY, "net_arch": (64, 64)})
+                         start_lesson=41, value_warmup_rollouts=1, eval_episodes=1, **{**TINY, "net_arch": (64, 64)})
     run = train(config, policies_dir=tmp_path)
     demo = json.loads((run / "demonstrations.json").read_text())
     assert demo["episodes"] == 8 and demo["samples"] > 300 and demo["lesson"] == 41
@@ -131,3 +131,10 @@ def test_scripted_init_clones_the_controller(tmp_path):
     assert mse < 0.3 * power
     # The warm-up rollout trained the critic only: the policy's std is still the initial one.
     np.testing.assert_allclose(actor.model.policy.log_std.detach().numpy(), config.log_std_init)
+    # The checkpoint at 128 steps was evaluated on the full task and kept as the best so far.
+    with open(run / "eval_log.csv") as f:
+        evals = list(csv.DictReader(f))
+    assert [int(r["steps"]) for r in evals] == [128] and evals[0]["episodes"] == "1"
+    best = json.loads((run / "best" / "checkpoint.json").read_text())
+    assert best["steps"] == 128 and best["eval"]["success_rate"] == float(evals[0]["success_rate"])
+    BatchActor(resolve(str(run / "best")))
