@@ -188,6 +188,11 @@ class CraneGraspEnv(gym.Env):
         self._is_support = np.zeros(m.ngeom, bool)
         self._is_support[[m.geom("ground").id, self._plane_geom]] = True
         # The claws' collision bits (forwarder.xml): the plane collides with them from a lesson on.
+        is_vc = self._is_vehicle[:, None] & self._is_crane[None, :]
+        self._bunk_pair = is_vc | is_vc.T  # geom pairs that are a crane-vehicle collision
+        self._limit_lo = self.joint_range[:3, 0] + LIMIT_TOL
+        self._limit_hi = self.joint_range[:3, 1] - LIMIT_TOL
+        self._force_saturated = FORCE_SATURATION * self.force_limit[:3]
         self._claw_mask = int(np.bitwise_or.reduce(m.geom_contype[self._is_claw_r | self._is_claw_l]))
 
         self._obstacles = self._vehicle_footprints()
@@ -206,7 +211,7 @@ class CraneGraspEnv(gym.Env):
         self._u = np.zeros(len(ACTUATORS))
         self._work = np.zeros(len(ACTUATORS))
         self._work_grasp = None
-        self._power = np.zeros(len(ACTUATORS))
+        self._power = np.zeros((self.substeps, len(ACTUATORS)))
         self._time_steps = 0
         self._return = 0.0
         self._support_z = 0.0
@@ -349,11 +354,12 @@ class CraneGraspEnv(gym.Env):
         for _ in range(ACTION_REPEAT):
             self._u += np.clip(target - self._u, -self._rate, self._rate)
             d.ctrl[self._act_ids] = self._u
-            for _ in range(self.substeps):
+            power = self._power  # (substeps, actuators): f * v after each substep
+            for i in range(self.substeps):
                 mujoco.mj_step(m, d)
-                np.multiply(d.actuator_force, d.actuator_velocity, out=self._power)
-                np.maximum(self._power, 0.0, out=self._power)
-                self._work += self._power * dt
+                np.multiply(d.actuator_force, d.actuator_velocity, out=power[i])
+            np.maximum(power, 0.0, out=power)  # no recuperation
+            self._work += power.sum(axis=0) * dt
             self._time_steps += 1
             if trace is not None:
                 trace.append(self._tip_state())
@@ -402,18 +408,15 @@ class CraneGraspEnv(gym.Env):
         if d.ncon:
             g = d.contact.geom[: d.ncon]
             a, b = g[:, 0], g[:, 1]
-            if np.any((self._is_vehicle[a] & self._is_crane[b]) | (self._is_crane[a] & self._is_vehicle[b])):
+            if self._bunk_pair[a, b].any():
                 return "bunk_collision"
             if self._work_grasp is None:
-                log_a, log_b = a == self._log_geom, b == self._log_geom
-                other = np.where(log_a, b, a)[log_a | log_b]
+                other = np.concatenate((b[a == self._log_geom], a[b == self._log_geom]))
                 if self._is_claw_r[other].any() and self._is_claw_l[other].any():
                     self._work_grasp = self._work.copy()
         q = d.qpos[self._joint_qpos[:3]]
         force = d.actuator_force[self._act_ids[:3]]
-        lo, hi = self.joint_range[:3, 0], self.joint_range[:3, 1]
-        at_limit = (q <= lo + LIMIT_TOL) | (q >= hi - LIMIT_TOL)
-        if np.any(at_limit & (np.abs(force) >= FORCE_SATURATION * self.force_limit[:3])):
+        if ((q <= self._limit_lo) | (q >= self._limit_hi))[np.abs(force) >= self._force_saturated].any():
             return "limit_force"
         if self.is_success():
             return "success"
