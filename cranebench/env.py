@@ -78,7 +78,8 @@ class CraneGraspEnv(gym.Env):
     no information the paper's agent lacked; they spare the network learning the kinematics.
 
     ## Rewards
-    - success: `success_reward`, divided by `1 + E / energy_scale_J` when `energy=True`, where E
+    - success: `success_reward`, divided by `(1 + E / energy_scale_J) ** energy_exponent` when
+      `energy=True` (exponent 1: inversely with energy, as in the paper), where E
       is the q1-q4 work up to grasp initiation; the episode then terminates;
     - shaping, every agent step: `shaping_weight * p * (1 + s) / 2` with proximity
       `p = (exp(-d / 2 m) + exp(-d / 0.3 m)) / 2`, d the boom tip's distance from the point above the log where a
@@ -100,7 +101,7 @@ class CraneGraspEnv(gym.Env):
     | lesson | None: the full task; k: curriculum lesson k (see `cranebench.curriculum`) |
     | log_length_m | 3.0 (the paper trains on 1.5) |
     | energy | scale the success reward inversely with q1-q4 energy |
-    | energy_scale_J | energy at which the success reward is halved |
+    | energy_scale_J, energy_exponent | the energy scaling of the success reward (see Rewards) |
     | success_reward, shaping_weight | reward scales |
     | n_stack | number of stacked frames in an observation |
     | render_mode | None or "rgb_array" |
@@ -117,6 +118,7 @@ class CraneGraspEnv(gym.Env):
         log_length_m: float = 3.0,
         energy: bool = False,
         energy_scale_J: float = 50_000.0,
+        energy_exponent: float = 1.0,
         success_reward: float = 100.0,
         shaping_weight: float = 0.02,
         n_stack: int = 8,
@@ -150,6 +152,9 @@ class CraneGraspEnv(gym.Env):
         self.log_length_m = float(log_length_m)
         self.energy = bool(energy)
         self.energy_scale_J = float(energy_scale_J)
+        if energy_exponent <= 0:
+            raise ValueError(f"energy_exponent must be positive, got {energy_exponent}")
+        self.energy_exponent = float(energy_exponent)
         self.success_reward = float(success_reward)
         self.shaping_weight = float(shaping_weight)
         self.n_stack = int(n_stack)
@@ -374,7 +379,7 @@ class CraneGraspEnv(gym.Env):
         if success:
             reward = self.success_reward
             if self.energy:
-                reward /= 1.0 + self.energy_q1_q4_J / self.energy_scale_J
+                reward /= (1.0 + self.energy_q1_q4_J / self.energy_scale_J) ** self.energy_exponent
         elif reason in ("bunk_collision", "limit_force", "unstable"):
             reward = -self._return if self.failure_return == "cancel" else 0.0
         else:

@@ -56,6 +56,8 @@ class TrainConfig:
     # let the entropy bonus drive the std above 1 before any grasp was found, in a trial run here)
     log_length_m: float = 1.5  # the paper trains on 1.5 m logs
     energy_scale_J: float = 10_000.0
+    energy_exponent: float = 1.0  # success reward / (1 + E / energy_scale_J) ** energy_exponent
+    shaping_weight: float = 0.02  # the env's proximity shaping per decision (0: sparse reward only)
     advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
     advance_window: int = 20
     start_lesson: int = 0
@@ -98,7 +100,8 @@ class TrainConfig:
 
     def env_kwargs(self) -> dict:
         return {"log_length_m": self.log_length_m, "energy": self.energy,
-                "energy_scale_J": self.energy_scale_J, "n_stack": self.n_stack}
+                "energy_scale_J": self.energy_scale_J, "energy_exponent": self.energy_exponent,
+                "shaping_weight": self.shaping_weight, "n_stack": self.n_stack}
 
 
 def _make_env(kwargs: dict, lesson: int, seed: int):
@@ -260,7 +263,7 @@ def evaluate_deterministic(model, venv, config: TrainConfig, episodes: int) -> d
     """Success, cycle time and energy of the deterministic policy on the full task (3 m log)."""
     from cranebench.env import CraneGraspEnv
 
-    env = CraneGraspEnv(energy=config.energy, energy_scale_J=config.energy_scale_J, n_stack=config.n_stack)
+    env = CraneGraspEnv(**{**config.env_kwargs(), "log_length_m": 3.0})
     successes, cycles, energies = 0, [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=EVAL_SEED + i)

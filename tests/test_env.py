@@ -230,10 +230,11 @@ def test_info_keys(env):
 
 def test_energy_scaled_success_reward():
     plain, scaled = CraneGraspEnv(), CraneGraspEnv(energy=True, energy_scale_J=10_000.0)
+    cubed = CraneGraspEnv(energy=True, energy_scale_J=3_000.0, energy_exponent=3.0)
     from cranebench.controllers import ScriptedController
 
     rewards = []
-    for env in (plain, scaled):
+    for env in (plain, scaled, cubed):
         ctrl = ScriptedController(env.model)
         obs, _ = env.reset(seed=0)
         done = False
@@ -242,10 +243,11 @@ def test_energy_scaled_success_reward():
             done = term or trunc
         assert info["success"]
         rewards.append((r, info["energy_q1_q4_J"]))
-    (r_plain, e), (r_scaled, e2) = rewards
-    assert e == pytest.approx(e2)
+    (r_plain, e), (r_scaled, e2), (r_cubed, e3) = rewards
+    assert e == pytest.approx(e2) and e == pytest.approx(e3)
     assert r_plain == pytest.approx(100.0)
     assert r_scaled == pytest.approx(100.0 / (1 + e / 10_000.0))
+    assert r_cubed == pytest.approx(100.0 / (1 + e / 3_000.0) ** 3)
 
 
 def test_render_rgb_array():

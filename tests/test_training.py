@@ -62,6 +62,11 @@ def test_energy_switch_reaches_the_envs():
         assert venv.get_attr("energy") == [energy] * 2
         assert venv.get_attr("log_length_m") == [1.5] * 2
         venv.close()
+    # The energy scaling and the shaping weight reach the envs too.
+    venv = make_vec_env(TrainConfig(energy=True, energy_exponent=3.0, energy_scale_J=2e4, shaping_weight=0.0, **TINY), 0)
+    assert venv.get_attr("energy_exponent") == [3.0] * 2 and venv.get_attr("energy_scale_J") == [2e4] * 2
+    assert venv.get_attr("shaping_weight") == [0.0] * 2
+    venv.close()
 
 
 def test_saved_policy_loads_and_acts_deterministically(tmp_path):
