@@ -4,7 +4,7 @@ The trivial env has the same observation and action shapes and costs nothing to 
 it, with the same network, rollout and update settings, is the ceiling for any env on this
 machine. Target (training issue): at least 2,500 agent steps/s.
 
-    python benchmarks/train_throughput.py [--steps 40960] [--vec-env dummy subproc batched]
+    python benchmarks/train_throughput.py [--steps 81920] [--vec-env dummy subproc batched]
 """
 
 from __future__ import annotations
@@ -17,47 +17,71 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from cranebench.env import FRAME_SIZE
 from cranebench.training import TrainConfig, train
 
 
+OBS = 8 * FRAME_SIZE  # 8 stacked frames, as cranebench's env
+
+
 class Trivial(gym.Env):
-    observation_space = gym.spaces.Box(-np.inf, np.inf, (200,), np.float32)
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         self._t = 0
-        return np.zeros(200, np.float32), {}
+        return np.zeros(OBS, np.float32), {}
 
     def step(self, action):
         self._t += 1
-        return np.zeros(200, np.float32), 0.0, False, self._t >= 200, {}
+        return np.zeros(OBS, np.float32), 0.0, False, self._t >= 200, {}
+
+
+def _steady(rows: list[tuple[int, float]]) -> float:
+    """Steps per second between the first and the last rollout: start-up (imports, env and
+    network construction) left out, PPO updates included."""
+    (s0, t0), (s1, t1) = rows[0], rows[-1]
+    return (s1 - s0) / (t1 - t0)
 
 
 def ceiling(config: TrainConfig, steps: int) -> float:
     from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
+
+    class Clock(BaseCallback):
+        rows: list = []
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            self.rows.append((self.num_timesteps, time.perf_counter()))
 
     torch.set_num_threads(1)
-    venv = VecNormalize(DummyVecEnv([Trivial for _ in range(config.n_envs)]), gamma=config.gamma)
+    venv = VecNormalize(VecMonitor(DummyVecEnv([Trivial for _ in range(config.n_envs)])), gamma=config.gamma)
     model = PPO("MlpPolicy", venv, n_steps=config.n_steps, batch_size=config.batch_size,
                 n_epochs=config.n_epochs, policy_kwargs={"net_arch": list(config.net_arch),
                                                          "activation_fn": torch.nn.ReLU}, device="cpu")
-    t0 = time.perf_counter()
-    model.learn(steps)
-    return steps / (time.perf_counter() - t0)
+    clock = Clock()
+    model.learn(steps, callback=clock)
+    return _steady(clock.rows)
 
 
 def ours(config: TrainConfig) -> float:
+    import csv
+
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        train(config, policies_dir=tmp)
-        return config.steps / (time.perf_counter() - t0)
+        run = train(config, policies_dir=tmp)
+        with open(run / "train_log.csv") as f:
+            rows = [(int(r["steps"]), float(r["wall_time_s"])) for r in csv.DictReader(f)]
+    return _steady(rows)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=40_960)
+    parser.add_argument("--steps", type=int, default=81_920)
     parser.add_argument("--vec-env", nargs="+", default=["dummy", "subproc", "batched"])
     args = parser.parse_args()
     base = TrainConfig(name="bench", steps=args.steps, checkpoint_every=10**12)
