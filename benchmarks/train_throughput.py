@@ -41,6 +41,8 @@ class Trivial(gym.Env):
 def _steady(rows: list[tuple[int, float]]) -> float:
     """Steps per second between the first and the last rollout: start-up (imports, env and
     network construction) left out, PPO updates included."""
+    if len(rows) < 2:
+        raise SystemExit("too few rollouts to time: raise --steps")
     (s0, t0), (s1, t1) = rows[0], rows[-1]
     return (s1 - s0) / (t1 - t0)
 
@@ -51,7 +53,9 @@ def ceiling(config: TrainConfig, steps: int) -> float:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
 
     class Clock(BaseCallback):
-        rows: list = []
+        def __init__(self):
+            super().__init__()
+            self.rows = []
 
         def _on_step(self) -> bool:
             return True

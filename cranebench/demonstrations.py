@@ -27,6 +27,16 @@ class Demonstrations:
     successes: int
 
 
+def demo_seed(seed: int, episode: int) -> int:
+    """Seed of demonstration episode `episode`: a stream apart from evaluation and training seeds."""
+    return int(np.random.SeedSequence([seed, episode, 0xDE70]).generate_state(1)[0])
+
+
+def actor_parameters(policy) -> list:
+    """The parameters of an SB3 actor-critic policy's mean action (not the critic, not the std)."""
+    return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+
+
 def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int) -> Demonstrations:
     """Roll out the scripted controller for `episodes` seeded episodes, with DART noise."""
     from cranebench.controllers import ScriptedController
@@ -38,7 +48,7 @@ def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int) -> D
     obs_rows, act_rows, successes = [], [], 0
     for k in range(episodes):
         sigma = NOISE_LEVELS[k % len(NOISE_LEVELS)]
-        obs, _ = env.reset(seed=seed * 100_003 + k)
+        obs, _ = env.reset(seed=demo_seed(seed, k))
         expert.reset()
         done = False
         while not done:
@@ -69,8 +79,7 @@ def behaviour_clone(model, venv, demos: Demonstrations, epochs: int, seed: int,
     policy = model.policy
     obs = torch.as_tensor(venv.normalize_obs(demos.obs), dtype=torch.float32)
     target = torch.as_tensor(demos.actions, dtype=torch.float32)
-    params = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
-    optimizer = torch.optim.Adam(params, lr=lr)
+    optimizer = torch.optim.Adam(actor_parameters(policy), lr=lr)
     generator = torch.Generator().manual_seed(seed)
     policy.set_training_mode(True)
     n = len(obs)

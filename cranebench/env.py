@@ -192,12 +192,12 @@ class CraneGraspEnv(gym.Env):
         self._is_claw_l = np.isin(geom_body, [m.body("claw_left").id])
         self._is_support = np.zeros(m.ngeom, bool)
         self._is_support[[m.geom("ground").id, self._plane_geom]] = True
-        # The claws' collision bits (forwarder.xml): the plane collides with them from a lesson on.
         is_vc = self._is_vehicle[:, None] & self._is_crane[None, :]
         self._bunk_pair = is_vc | is_vc.T  # geom pairs that are a crane-vehicle collision
         self._limit_lo = self.joint_range[:3, 0] + LIMIT_TOL
         self._limit_hi = self.joint_range[:3, 1] - LIMIT_TOL
         self._force_saturated = FORCE_SATURATION * self.force_limit[:3]
+        # The claws' collision bits (forwarder.xml): the plane collides with them from a lesson on.
         self._claw_mask = int(np.bitwise_or.reduce(m.geom_contype[self._is_claw_r | self._is_claw_l]))
 
         self._obstacles = self._vehicle_footprints()
@@ -499,10 +499,9 @@ class CraneGraspEnv(gym.Env):
         if quat[0] < 0:
             quat = -quat
         ids = self._act_ids
-        frame = np.empty(FRAME_SIZE)
-        frame[:_BASE_FRAME] = np.concatenate([
+        frame = np.concatenate([
             log_pos, quat, d.actuator_length[ids], d.actuator_velocity[ids],
-            d.actuator_force[ids] / self.force_limit,
+            d.actuator_force[ids] / self.force_limit, np.zeros(FRAME_SIZE - _BASE_FRAME),
         ])
         for p in self.perturbations:
             p.observe(self, frame, self._perturb_rng)

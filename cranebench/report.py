@@ -132,9 +132,16 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
             continue
         cfg = json.loads(cfg_path.read_text())["config"]
         meta = _training_meta(policies_dir, name)
-        start = ("behaviour clone of the scripted controller, then PPO on the full task"
-                 if cfg.get("init") == "scripted" else f"PPO from random weights, curriculum from lesson {cfg.get('start_lesson', 0)}")
-        reward = "energy-scaled success reward" if cfg.get("energy") else "no energy term"
+        lesson = cfg.get("start_lesson", 0)
+        n_lessons = meta.get("n_lessons")
+        where = ("on the full task" if n_lessons is not None and lesson >= n_lessons - 1
+                 else f"through the curriculum from lesson {lesson}")
+        start = (f"behaviour clone of the scripted controller, then PPO {where}"
+                 if cfg.get("init") == "scripted" else f"PPO from random weights {where}")
+        reward = (f"success reward / (1 + E / {cfg.get('energy_scale_J', 1e4) / 1e3:g} kJ)^{cfg.get('energy_exponent', 1.0):g}"
+                  if cfg.get("energy") else "no energy term")
+        if cfg.get("shaping_weight", 0.02) == 0:
+            reward += ", no shaping"
         budget = f"{meta['steps']:,} PPO steps in {meta['wall_time_s'] / 60:.0f} min" if meta else "no metadata"
         lines.append(f"{name}: {start}; {reward}; seed {cfg.get('seed')}; {budget}")
     return lines

@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import sys
 import time
@@ -153,6 +154,7 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
             self.wall0 = time.time() - state["wall_time_s"]
             self.next_checkpoint = (state["steps"] // config.checkpoint_every + 1) * config.checkpoint_every
             self.progress = None
+            self.eval_env = None
 
         def _on_training_start(self) -> None:
             from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -193,14 +195,23 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
                     self.training_env.env_method("set_lesson", self.lesson)
             if self.num_timesteps >= self.next_checkpoint:
                 self.next_checkpoint += config.checkpoint_every
+                best = config.eval_episodes and self._evaluate()  # first: the checkpoint records it
                 save_checkpoint(self.model, run_dir, self.state())
-                if config.eval_episodes:
-                    self._evaluate()
+                if best:
+                    best_dir = run_dir / BEST_DIR
+                    best_dir.mkdir(exist_ok=True)
+                    for name in (MODEL_FILE, NORM_FILE, STATE_FILE):
+                        shutil.copyfile(run_dir / name, best_dir / (name + ".tmp"))
+                        os.replace(best_dir / (name + ".tmp"), best_dir / name)
             return True
 
-        def _evaluate(self) -> None:
-            """Deterministic episodes on the full task; keep the best checkpoint in best/."""
-            result = evaluate_deterministic(self.model, self.training_env, config, config.eval_episodes)
+        def _evaluate(self) -> bool:
+            """Deterministic episodes on the full task; whether they beat every earlier checkpoint."""
+            if self.eval_env is None:
+                from cranebench.env import CraneGraspEnv
+
+                self.eval_env = CraneGraspEnv(**{**config.env_kwargs(), "log_length_m": 3.0})
+            result = evaluate_deterministic(self.model, self.training_env, self.eval_env, config.eval_episodes)
             with open(run_dir / EVAL_FILE, "a", newline="") as f:
                 csv.writer(f).writerow([int(self.num_timesteps), f"{time.time() - self.wall0:.1f}",
                                         result["episodes"], f"{result['success_rate']:.4f}",
@@ -209,16 +220,15 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
             best = state.get("best_eval")
             if best is None or key > tuple(best["key"]):
                 state["best_eval"] = {"key": list(key), "steps": int(self.num_timesteps), **result}
-                best_dir = run_dir / BEST_DIR
-                best_dir.mkdir(exist_ok=True)
-                save_checkpoint(self.model, best_dir, {**self.state(), "eval": result})
+                return True
+            return False
 
         def _on_rollout_start(self) -> None:
             # Value warm-up: hold the policy while the critic learns the cloned policy's returns.
             hold = self.num_timesteps < config.value_warmup_rollouts * config.n_steps * config.n_envs
-            policy = self.model.policy
-            for p in (*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(),
-                      policy.log_std):
+            from cranebench.demonstrations import actor_parameters
+
+            for p in (*actor_parameters(self.model.policy), self.model.policy.log_std):
                 p.requires_grad_(not hold)
 
         def _on_rollout_end(self) -> None:
@@ -259,11 +269,9 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
     return _Curriculum()
 
 
-def evaluate_deterministic(model, venv, config: TrainConfig, episodes: int) -> dict:
-    """Success, cycle time and energy of the deterministic policy on the full task (3 m log)."""
-    from cranebench.env import CraneGraspEnv
-
-    env = CraneGraspEnv(**{**config.env_kwargs(), "log_length_m": 3.0})
+def evaluate_deterministic(model, venv, env, episodes: int) -> dict:
+    """Success, cycle time and energy of the deterministic policy in `env` (the full task),
+    observations normalized by `venv`'s statistics, episodes seeded EVAL_SEED + i."""
     successes, cycles, energies = 0, [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=EVAL_SEED + i)
@@ -276,7 +284,6 @@ def evaluate_deterministic(model, venv, config: TrainConfig, episodes: int) -> d
             successes += 1
             cycles.append(info["cycle_time_s"])
             energies.append(info["energy_q1_q4_J"])
-    env.close()
     return {"episodes": episodes, "success_rate": successes / episodes,
             "mean_cycle_time_s": float(np.mean(cycles)) if cycles else 0.0,
             "mean_energy_J": float(np.mean(energies)) if energies else 0.0}

@@ -54,8 +54,10 @@ def test_observation_layout(env):
     # Derived features: boom tip minus the grasp point above the log, and the doubled yaw error.
     goal = env.data.body("log").xpos + (0.0, 0.0, env.kinematics.hang_m)
     np.testing.assert_allclose(frame[OBS_TIP_TO_GOAL], env.data.site("boom_tip").xpos - goal, atol=1e-5)
+    gx, lx = env.data.body("grapple").xmat.reshape(3, 3)[:, 0], env.data.body("log").xmat.reshape(3, 3)[:, 0]
+    signed = np.arctan2(gx[1], gx[0]) - np.arctan2(lx[1], lx[0])  # grapple yaw minus log yaw
+    np.testing.assert_allclose(frame[OBS_YAW_ERROR], (np.sin(2 * signed), np.cos(2 * signed)), atol=1e-5)
     assert frame[OBS_YAW_ERROR][1] == pytest.approx(np.cos(2 * env._yaw_error()), abs=1e-5)
-    assert np.hypot(*frame[OBS_YAW_ERROR]) == pytest.approx(1.0, abs=1e-5)
     obs2, *_ = env.step(np.zeros(6))
     # The stack shifts by one frame per agent step.
     np.testing.assert_array_equal(obs2[:-FRAME_SIZE], obs[FRAME_SIZE:])

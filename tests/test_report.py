@@ -157,19 +157,20 @@ def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_pat
     from cranebench.report import load_store, performance_rows, training_origins
 
     frames, out, _ = store
-    for name, init, energy in (("A", "scripted", False), ("B", "none", True)):
+    for name, init, energy, lesson in (("A", "scripted", False, 41), ("B", "none", True, 0)):
         run = tmp_path / name
         run.mkdir()
-        (run / "config.json").write_text(json.dumps({"config": {"init": init, "energy": energy, "seed": 3,
-                                                                "start_lesson": 0}}))
-        (run / "metadata.json").write_text(json.dumps({"steps": 2_000_000, "wall_time_s": 1200.0,
+        (run / "config.json").write_text(json.dumps({"config": {
+            "init": init, "energy": energy, "seed": 3, "start_lesson": lesson, "energy_scale_J": 3000.0,
+            "energy_exponent": 1.0, "shaping_weight": 0.0 if energy else 0.02}}))
+        (run / "metadata.json").write_text(json.dumps({"steps": 2_000_000, "wall_time_s": 1200.0, "n_lessons": 42,
                                                        "demo_samples": 170_000 if init == "scripted" else 0}))
     lines = training_origins(tmp_path, ["A", "B", "scripted"])
     assert lines == [
         "A: behaviour clone of the scripted controller, then PPO on the full task; no energy term; seed 3; "
         "2,000,000 PPO steps in 20 min",
-        "B: PPO from random weights, curriculum from lesson 0; energy-scaled success reward; seed 3; "
-        "2,000,000 PPO steps in 20 min",
+        "B: PPO from random weights through the curriculum from lesson 0; success reward / (1 + E / 3 kJ)^1, "
+        "no shaping; seed 3; 2,000,000 PPO steps in 20 min",
     ]
     header, rows = performance_rows(load_store(out.parent), "A", tmp_path)
     steps = {r[0]: r[header.index("training steps")] for r in rows}

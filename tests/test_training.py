@@ -119,27 +119,36 @@ def test_settings_from_file_and_overrides(tmp_path):
 
 def test_scripted_init_clones_the_controller(tmp_path):
     """`init=scripted`: the policy starts from a least-squares clone of the scripted controller."""
+    import dataclasses
+
     from cranebench.demonstrations import collect
 
-    config = TrainConfig(name="di", steps=128, init="scripted", demo_episodes=8, bc_epochs=40,
-                         start_lesson=41, value_warmup_rollouts=1, eval_episodes=1, **{**TINY, "net_arch": (64, 64)})
+    config = TrainConfig(name="di", steps=256, init="scripted", demo_episodes=8, bc_epochs=40,
+                         start_lesson=41, value_warmup_rollouts=2, eval_episodes=1, **{**TINY, "net_arch": (64, 64)})
     run = train(config, policies_dir=tmp_path)
     demo = json.loads((run / "demonstrations.json").read_text())
     assert demo["episodes"] == 8 and demo["samples"] > 300 and demo["lesson"] == 41
     assert demo["final_mse"] < 0.02  # labels in [-1, 1]: a clone, not a random net (about 0.3)
-    # The saved policy acts like the controller on states it never saw (other seeds), with the
-    # warm-up rollout leaving the cloned actor untouched.
+    # The saved policy acts like the controller on states it never saw (other seeds).
     actor = BatchActor(resolve(str(run)))
     held_out = collect(config.env_kwargs(), 41, 1, seed=7)
     pred = np.clip(actor.act(list(range(len(held_out.obs))), held_out.obs), -1, 1)
     mse, power = float(np.mean((pred - held_out.actions) ** 2)), float(np.mean(held_out.actions ** 2))
     assert mse < 0.3 * power
-    # The warm-up rollout trained the critic only: the policy's std is still the initial one.
+    # The update after the first rollout (learning rate half the initial, the last one's decays
+    # to zero) trained the critic only: the policy's std is still the initial one. After the
+    # warm-up the policy trains too.
     np.testing.assert_allclose(actor.model.policy.log_std.detach().numpy(), config.log_std_init)
-    # The checkpoint at 128 steps was evaluated on the full task and kept as the best so far.
+    train(dataclasses.replace(config, steps=512), policies_dir=tmp_path, resume=True)
+    log_std = BatchActor(resolve(str(run))).model.policy.log_std.detach().numpy()
+    assert not np.allclose(log_std, config.log_std_init)
+    # Every checkpoint was evaluated on the full task; best/ and the run's state hold the best.
     with open(run / "eval_log.csv") as f:
         evals = list(csv.DictReader(f))
-    assert [int(r["steps"]) for r in evals] == [128] and evals[0]["episodes"] == "1"
+    assert [int(r["steps"]) for r in evals] == [128, 256, 384, 512] and {r["episodes"] for r in evals} == {"1"}
+    key = [(float(r["success_rate"]), -float(r["mean_cycle_time_s"])) for r in evals]
+    best_steps = int(evals[max(range(4), key=lambda i: (key[i], -i))]["steps"])  # the first of equals
     best = json.loads((run / "best" / "checkpoint.json").read_text())
-    assert best["steps"] == 128 and best["eval"]["success_rate"] == float(evals[0]["success_rate"])
+    assert best["steps"] == best["best_eval"]["steps"] == best_steps
+    assert json.loads((run / "checkpoint.json").read_text())["best_eval"]["steps"] == best_steps
     BatchActor(resolve(str(run / "best")))
