@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 
 from cranebench.env import (ACTION_REPEAT, FRAME_SIZE, OBS_ACT_POS, OBS_LOG_POS, OBS_LOG_QUAT,
-                            RATE_LIMIT_FRACTION, TIME_STEP_S)
+                            RATE_LIMIT_FRACTION, TIME_STEP_S, quat_yaw)
 from cranebench.model import ACTUATORS, CraneKinematics, load_model
 
 # Stage machine parameters (estimates, tuned on the nominal task).
@@ -98,8 +98,7 @@ class ScriptedController:
         frame = np.asarray(obs, dtype=np.float64).reshape(-1)[-FRAME_SIZE:]
         log = frame[OBS_LOG_POS]
         quat = frame[OBS_LOG_QUAT]
-        log_yaw = float(np.arctan2(2 * (quat[0] * quat[3] + quat[1] * quat[2]),
-                                   1 - 2 * (quat[2] ** 2 + quat[3] ** 2)))
+        log_yaw = quat_yaw(quat)
         q = frame[OBS_ACT_POS]
         hang = self.kin.hang_m
         self._stage_time += self._decision_s

@@ -53,6 +53,11 @@ OBS_YAW_ERROR = slice(28, 30)
 _BASE_FRAME = 25
 
 
+def quat_yaw(q) -> float:
+    """Yaw (rad) of the unit quaternion q = (w, x, y, z): its rotation about the z axis."""
+    return float(np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))
+
+
 class CraneGraspEnv(gym.Env):
     """Grasp a single log with the forwarder crane by actuator-space velocity control.
 
@@ -508,8 +513,7 @@ class CraneGraspEnv(gym.Env):
         # Derived features, from the observed (possibly perturbed) log pose.
         tip = vrot.T @ (d.site_xpos[self._tip_site] - vpos)
         frame[OBS_TIP_TO_GOAL] = tip - frame[OBS_LOG_POS] - (0.0, 0.0, self.kinematics.hang_m)
-        q = frame[OBS_LOG_QUAT]
-        log_yaw = np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+        log_yaw = quat_yaw(frame[OBS_LOG_QUAT])
         gx = vrot.T @ d.xmat[self._grapple_body].reshape(3, 3)[:, 0]
         delta = 2.0 * (np.arctan2(gx[1], gx[0]) - log_yaw)
         frame[OBS_YAW_ERROR] = (np.sin(delta), np.cos(delta))

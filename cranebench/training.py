@@ -225,6 +225,8 @@ def curriculum_callback(config: TrainConfig, run_dir: Path, state: dict):
 
         def _on_rollout_start(self) -> None:
             # Value warm-up: hold the policy while the critic learns the cloned policy's returns.
+            if not config.value_warmup_rollouts:
+                return
             hold = self.num_timesteps < config.value_warmup_rollouts * config.n_steps * config.n_envs
             from cranebench.demonstrations import actor_parameters
 
@@ -409,7 +411,8 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
             n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
             gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
             ent_coef=config.ent_coef, seed=config.seed, device=config.device, verbose=0,
-            target_kl=config.target_kl or None, policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU,
+            target_kl=config.target_kl or None,
+            policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU,
                            "log_std_init": config.log_std_init},
         )
         if config.init == "scripted":
