@@ -8,6 +8,8 @@ reach it exactly as they reach a policy.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import mujoco
 import numpy as np
 
@@ -15,6 +17,7 @@ from cranebench.model import ACTUATORS, CraneKinematics, load_model
 from cranebench.observation import (
     ACTION_REPEAT,
     FRAME_SIZE,
+    OBS_ACT_FORCE,
     OBS_ACT_POS,
     OBS_LOG_POS,
     OBS_LOG_QUAT,
@@ -22,23 +25,44 @@ from cranebench.observation import (
 )
 from cranebench.physics import RATE_LIMIT_FRACTION, TIME_STEP_S
 
-# Stage machine parameters (estimates, tuned on the nominal task).
+# Fixed geometry of the stage machine.
 SAFE_TIP_Z_M = 4.85  # boom-tip height that clears the bunk stakes with the grapple hanging
-HOVER_M = 0.55  # grasp centre above the log while aligning
 NEAR_XY_M = 1.2  # leave the safe height once this close to the log horizontally
 GRASP_RISE_M = 0.05  # grasp centre above the log centre at the bottom of the descent
 CLOSE_RISE_M = 0.15  # the grapple rises this much while closing, so the claws do not dig in
 LIFT_M = 0.8
-SETTLE_S = 0.6  # wait at the hover point for the grapple swing to calm
-CLOSE_S = 1.6
 RETRY_S = 1.2  # lifting this long without the log rising means a miss: open and try again
 RISEN_M = 0.05
 POS_TOL = np.array([0.03, 0.015, 0.015, 0.03, 0.05, 0.02])  # actuator tracking tolerance
 Q4_PREFERENCE_M = (0.6, 0.9, 0.3, 1.15, 0.0)  # telescope extensions tried in order
 OPEN_Q6_M = 0.2
 CLEAR_Q1_RAD = 0.5  # slewing angle beyond which the open claws clear the bunk
-# Fraction of the rate-limited deceleration the tracking law plans with.
-DECEL_MARGIN = 0.5
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Timing of the stage machine (estimates, tuned on the nominal task).
+
+    `REFERENCE` is the classical reference of every table: cautious, about 9 s per cycle.
+    `FAST` is the demonstrator for demonstration-initialized training (`demo_profile="fast"`):
+    it lowers the boom as soon as the grapple clears the bunk, hovers lower without settling, and
+    closes until the claws push with 60% of q6's force limit instead of for a fixed time:
+    17% shorter cycles at the same success (README, "Scripted profiles").
+    """
+
+    hover_m: float = 0.55  # grasp centre above the log while aligning
+    settle_s: float = 0.6  # wait at the hover point for the grapple swing to calm
+    hover_tol: float = 1.0  # tracking tolerance at the hover point, as a multiple of POS_TOL
+    close_s: float = 1.6  # longest close
+    close_force: float = 2.0  # end the close once q6 pushes with this fraction of its limit (>1: never)
+    gain: float = 2.5  # 1/s, proportional tracking gain near the goal
+    decel_margin: float = 0.5  # fraction of the rate-limited deceleration the tracking law plans with
+    lower_when_clear: bool = False  # in transit, leave the safe height once the grapple clears the bunk
+
+
+REFERENCE = Profile()
+FAST = Profile(hover_m=0.25, settle_s=0.0, hover_tol=3.0, close_force=0.6, lower_when_clear=True)
+PROFILES = {"reference": REFERENCE, "fast": FAST}
 
 TRANSIT, HOVER, DESCEND, CLOSE, LIFT = range(5)
 
@@ -55,7 +79,12 @@ class ScriptedController:
     Call `reset()` at the start of each episode.
     """
 
-    def __init__(self, model: mujoco.MjModel | None = None):
+    def __init__(self, model: mujoco.MjModel | None = None, profile: Profile | str = REFERENCE):
+        if isinstance(profile, str):
+            if profile not in PROFILES:
+                raise ValueError(f"unknown scripted profile {profile!r}; valid: {', '.join(PROFILES)}")
+            profile = PROFILES[profile]
+        self.profile = profile
         self.model = model if model is not None else load_model()
         self.kin = CraneKinematics(self.model)
         ids = [self.model.actuator(a).id for a in ACTUATORS]
@@ -63,8 +92,8 @@ class ScriptedController:
         self.joint_range = np.array([self.model.joint(a).range for a in ACTUATORS])
         dt = TIME_STEP_S
         accel = self.speed_limit * RATE_LIMIT_FRACTION / dt
-        self._decel = accel * DECEL_MARGIN
-        self._gain = 2.5  # 1/s, proportional tracking gain near the goal
+        self._decel = accel * profile.decel_margin
+        self._gain = profile.gain
         self._decision_s = TIME_STEP_S * ACTION_REPEAT
         self.reset()
 
@@ -110,26 +139,29 @@ class ScriptedController:
         hang = self.kin.hang_m
         self._stage_time += self._decision_s
 
+        # Keep the claws in until the grapple is clear of the bunk stakes.
+        clear = abs(q[0]) > CLEAR_Q1_RAD
         if self.stage == LIFT:
             goal = self._lift_q
         else:
             if self.stage == TRANSIT:
-                tip = np.array([log[0], log[1], max(SAFE_TIP_Z_M, log[2] + hang + HOVER_M)])
+                hover_z = log[2] + hang + self.profile.hover_m
+                safe_z = hover_z if self.profile.lower_when_clear and clear else max(SAFE_TIP_Z_M, hover_z)
+                tip = np.array([log[0], log[1], safe_z])
             elif self.stage == HOVER:
-                tip = np.array([log[0], log[1], log[2] + hang + HOVER_M])
+                tip = np.array([log[0], log[1], log[2] + hang + self.profile.hover_m])
             elif self.stage == DESCEND:
                 tip = np.array([log[0], log[1], log[2] + hang + GRASP_RISE_M])
             else:  # CLOSE: hold the descent point, rising slowly
-                tip = self._close_tip + (0.0, 0.0, CLOSE_RISE_M * min(self._stage_time / CLOSE_S, 1.0))
-            # Keep the claws in until the grapple is clear of the bunk stakes.
-            clear = abs(q[0]) > CLEAR_Q1_RAD
+                tip = self._close_tip + (0.0, 0.0, CLOSE_RISE_M * min(self._stage_time / self.profile.close_s, 1.0))
             q6 = 0.0 if self.stage == CLOSE or not clear else OPEN_Q6_M
             goal = self._goal(tip, q, log_yaw, q6)
             if goal is None:  # out of reach: hold still rather than chase an impossible pose
                 return np.zeros(len(ACTUATORS), dtype=np.float32)
             if self.stage == CLOSE:
                 goal[4] = self._close_q[4]
-        reached = np.all(np.abs(goal - q)[:5] <= POS_TOL[:5])
+        err = np.abs(goal - q)[:5]
+        reached = np.all(err <= POS_TOL[:5])
 
         if self.stage == LIFT:
             if self._stage_time >= RETRY_S and log[2] < self._log_z0 + RISEN_M:
@@ -140,8 +172,8 @@ class ScriptedController:
             if q1_err * np.hypot(*rel) < NEAR_XY_M and abs(goal[3] - q[3]) < 0.3:
                 self._advance(HOVER)
         elif self.stage == HOVER:
-            if reached and q[5] > OPEN_Q6_M - 0.03:
-                if self._stage_time >= SETTLE_S:
+            if np.all(err <= self.profile.hover_tol * POS_TOL[:5]) and q[5] > OPEN_Q6_M - 0.03:
+                if self._stage_time >= self.profile.settle_s:
                     self._advance(DESCEND)
             else:
                 self._stage_time = 0.0
@@ -152,7 +184,8 @@ class ScriptedController:
                 self._log_z0 = float(log[2])
                 self._advance(CLOSE)
         elif self.stage == CLOSE:
-            if q[5] <= 0.01 or self._stage_time >= CLOSE_S:
+            clamped = abs(frame[OBS_ACT_FORCE][5]) >= self.profile.close_force
+            if q[5] <= 0.01 or clamped or self._stage_time >= self.profile.close_s:
                 tip = np.array([log[0], log[1], log[2] + hang + LIFT_M])
                 lift = self._goal(tip, q, log_yaw, 0.0)
                 self._lift_q = lift if lift is not None else q.copy()

@@ -66,14 +66,15 @@ def progress_line(description: str, total: int, unit: str, every: int, show: boo
 
 
 def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int, show: bool = False,
-            every: int = 50) -> Demonstrations:
-    """Roll out the scripted controller for `episodes` seeded episodes, with DART noise; with
-    `show`, a progress bar (a line every `every` episodes off a terminal)."""
+            every: int = 50, profile: str = "reference") -> Demonstrations:
+    """Roll out the scripted controller (`profile`: a `cranebench.controllers.PROFILES` key) for
+    `episodes` seeded episodes, with DART noise; with `show`, a progress bar (a line every `every`
+    episodes off a terminal)."""
     from cranebench.controllers import ScriptedController
     from cranebench.env import CraneGraspEnv
 
     env = CraneGraspEnv(lesson=lesson, **env_kwargs)
-    expert = ScriptedController(env.model)
+    expert = ScriptedController(env.model, profile)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDE70]))
     obs_rows, act_rows, successes = [], [], 0
     with progress_line("demonstrations", episodes, "episodes", every, show) as update:

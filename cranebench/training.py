@@ -72,6 +72,7 @@ class TrainConfig:
     target_kl: float = 0.0  # stop a PPO update's epochs early past this KL divergence (0: never)
     # Demonstration-initialized runs (`cranebench.demonstrations`; not in the paper):
     init: str = "none"  # "none": random weights; "scripted": behaviour-clone the scripted controller first
+    demo_profile: str = "reference"  # the scripted controller's profile that demonstrates ("reference", "fast")
     demo_episodes: int = 600
     bc_epochs: int = 40
     value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
@@ -102,6 +103,8 @@ class TrainConfig:
              f"vec_env must be 'batched', 'shared', 'subproc' or 'dummy', got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.init in ("none", "scripted"), f"init must be 'none' or 'scripted', got {self.init!r}"),
+            (self.demo_profile in ("reference", "fast"),
+             f"demo_profile must be 'reference' or 'fast', got {self.demo_profile!r}"),
             (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
             (self.eval_episodes >= 0, f"eval_episodes must not be negative, got {self.eval_episodes}"),
             (self.target_kl >= 0, f"target_kl must be 0 (off) or positive, got {self.target_kl}"),
@@ -461,13 +464,14 @@ def _clone_scripted(config: TrainConfig, model, venv, lesson: int, run_dir: Path
     from cranebench import demonstrations
 
     t0 = time.time()
-    demos = demonstrations.collect(config.training_env_kwargs(), lesson, config.demo_episodes, config.seed, show=True)
+    demos = demonstrations.collect(config.training_env_kwargs(), lesson, config.demo_episodes, config.seed, show=True,
+                                   profile=config.demo_profile)
     demonstrations.fit_normalizer(venv, demos)
     mse = demonstrations.behaviour_clone(model, venv, demos, config.bc_epochs, config.seed, show=True)
     _write_json(run_dir / DEMO_FILE, {
         "episodes": demos.episodes, "expert_successes": demos.successes, "samples": len(demos.obs),
         "noise_levels": demonstrations.NOISE_LEVELS, "bc_epochs": config.bc_epochs, "final_mse": mse,
-        "lesson": lesson, "wall_time_s": time.time() - t0,
+        "lesson": lesson, "profile": config.demo_profile, "wall_time_s": time.time() - t0,
     })
 
 

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from cranebench.controllers import RandomController, ScriptedController
 from cranebench.env import CraneGraspEnv
@@ -31,3 +32,20 @@ def test_random_controller_is_seeded():
     obs = np.zeros(200)
     np.testing.assert_array_equal(a.predict(obs), b.predict(obs))
     assert np.all(np.abs(a.predict(obs)) <= 1.0)
+
+
+def test_fast_profile_grasps_as_often_in_shorter_cycles():
+    # The demonstrator of the shipped policies: the same success on the same seeds, and cycles
+    # at least a second shorter, because it lowers the boom while slewing and does not settle.
+    env = CraneGraspEnv()
+    ref = [_run(env, ScriptedController(env.model), seed) for seed in range(200, 208)]
+    fast = [_run(env, ScriptedController(env.model, "fast"), seed) for seed in range(200, 208)]
+    assert sum(i["success"] for i in fast) >= sum(i["success"] for i in ref) - 1 >= 6
+    t_ref = np.mean([i["cycle_time_s"] for i in ref if i["success"]])
+    t_fast = np.mean([i["cycle_time_s"] for i in fast if i["success"]])
+    assert t_fast < t_ref - 1.0
+
+
+def test_unknown_profile_is_one_clear_error():
+    with pytest.raises(ValueError, match="unknown scripted profile 'quick'; valid: reference, fast"):
+        ScriptedController(profile="quick")
