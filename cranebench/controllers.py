@@ -57,12 +57,18 @@ class Profile:
     close_force: float = 2.0  # end the close once q6 pushes with this fraction of its limit (>1: never)
     gain: float = 2.5  # 1/s, proportional tracking gain near the goal
     decel_margin: float = 0.5  # fraction of the rate-limited deceleration the tracking law plans with
+    safe_tip_z_m: float = SAFE_TIP_Z_M  # boom-tip height of the transit until the grapple clears the bunk
     lower_when_clear: bool = False  # in transit, leave the safe height once the grapple clears the bunk
+    speed_scale: tuple[float, ...] = (1.0,) * 6  # the tracking law's top speed per actuator, as a fraction of its limit
 
 
 REFERENCE = Profile()
 FAST = Profile(hover_m=0.25, settle_s=0.0, hover_tol=3.0, close_force=0.6, lower_when_clear=True)
-PROFILES = {"reference": REFERENCE, "fast": FAST}
+# Slewing's work is mostly the kinetic energy given to the crane (none is recovered when it
+# brakes), so it falls with the square of the top slewing speed.
+ECO = Profile(hover_m=0.25, settle_s=0.0, hover_tol=3.0, close_force=0.6, lower_when_clear=True,
+              speed_scale=(0.3, 1.0, 1.0, 1.0, 1.0, 1.0), safe_tip_z_m=4.5)
+PROFILES = {"reference": REFERENCE, "fast": FAST, "eco": ECO}
 
 TRANSIT, HOVER, DESCEND, CLOSE, LIFT = range(5)
 
@@ -128,7 +134,8 @@ class ScriptedController:
     def _track(self, q: np.ndarray, goal: np.ndarray) -> np.ndarray:
         err = goal - q
         speed = np.minimum(self._gain * np.abs(err), np.sqrt(2 * self._decel * np.abs(err)))
-        return np.clip(np.sign(err) * speed / self.speed_limit, -1.0, 1.0)
+        cap = np.asarray(self.profile.speed_scale)
+        return np.clip(np.sign(err) * speed / self.speed_limit, -cap, cap)
 
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         frame = np.asarray(obs, dtype=np.float64).reshape(-1)[-FRAME_SIZE:]
@@ -146,7 +153,7 @@ class ScriptedController:
         else:
             if self.stage == TRANSIT:
                 hover_z = log[2] + hang + self.profile.hover_m
-                safe_z = hover_z if self.profile.lower_when_clear and clear else max(SAFE_TIP_Z_M, hover_z)
+                safe_z = hover_z if self.profile.lower_when_clear and clear else max(self.profile.safe_tip_z_m, hover_z)
                 tip = np.array([log[0], log[1], safe_z])
             elif self.stage == HOVER:
                 tip = np.array([log[0], log[1], log[2] + hang + self.profile.hover_m])

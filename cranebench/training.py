@@ -27,6 +27,7 @@ from cranebench.artifacts import (
     SB3_LOG_FILE,
     STATE_FILE,
 )
+from cranebench.controllers import PROFILES
 
 __all__ = ["TrainConfig", "train", "train_or_resume", "train_seeds", "make_vec_env", "BEST_DIR", "MODEL_FILE",
            "NORM_FILE", "CONFIG_FILE", "LOG_FILE", "EVAL_FILE", "META_FILE", "STATE_FILE", "DEMO_FILE", "POLICIES_DIR"]
@@ -72,7 +73,7 @@ class TrainConfig:
     target_kl: float = 0.0  # stop a PPO update's epochs early past this KL divergence (0: never)
     # Demonstration-initialized runs (`cranebench.demonstrations`; not in the paper):
     init: str = "none"  # "none": random weights; "scripted": behaviour-clone the scripted controller first
-    demo_profile: str = "reference"  # the scripted controller's profile that demonstrates ("reference", "fast")
+    demo_profile: str = "reference"  # the scripted profile that demonstrates (`cranebench.controllers.PROFILES`)
     demo_episodes: int = 600
     bc_epochs: int = 40
     value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
@@ -103,8 +104,8 @@ class TrainConfig:
              f"vec_env must be 'batched', 'shared', 'subproc' or 'dummy', got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.init in ("none", "scripted"), f"init must be 'none' or 'scripted', got {self.init!r}"),
-            (self.demo_profile in ("reference", "fast"),
-             f"demo_profile must be 'reference' or 'fast', got {self.demo_profile!r}"),
+            (self.demo_profile in PROFILES,
+             f"demo_profile must be one of {', '.join(PROFILES)}, got {self.demo_profile!r}"),
             (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
             (self.eval_episodes >= 0, f"eval_episodes must not be negative, got {self.eval_episodes}"),
             (self.target_kl >= 0, f"target_kl must be 0 (off) or positive, got {self.target_kl}"),

@@ -49,3 +49,15 @@ def test_fast_profile_grasps_as_often_in_shorter_cycles():
 def test_unknown_profile_is_one_clear_error():
     with pytest.raises(ValueError, match="unknown scripted profile 'quick'; valid: reference, fast"):
         ScriptedController(profile="quick")
+
+
+def test_eco_profile_spends_less_than_half_the_slewing_work():
+    # The energy policies' demonstrator caps slewing at 30% of q1's speed limit: slewing's work is
+    # mostly the crane's kinetic energy, which grows with the square of the speed.
+    env = CraneGraspEnv()
+    fast = [_run(env, ScriptedController(env.model, "fast"), seed) for seed in range(300, 306)]
+    eco = [_run(env, ScriptedController(env.model, "eco"), seed) for seed in range(300, 306)]
+    assert all(i["success"] for i in eco)
+    q1 = lambda infos: np.mean([i["energy_J"][0] for i in infos])  # noqa: E731
+    assert q1(eco) < 0.5 * q1(fast)
+    assert np.mean([i["energy_q1_q4_J"] for i in eco]) < 0.8 * np.mean([i["energy_q1_q4_J"] for i in fast])
