@@ -1,15 +1,17 @@
 """The report: tables and figures from the results store and the policies' training logs.
 
 Writes `report.md`, `report.pdf` (HTML rendered by weasyprint), `report.html` (the same HTML with
-the figures inline, for a browser) and `figures/*.png`. Every number comes from the stored
-records, every figure has a numbered caption, conditions are named as a user types them
-(`slope`, `slope:grade=0.25`), and section 10 lists the command that produced each evaluation.
+the figures inline, for a browser), `figures/*.png` and, where policies are training seeds of one
+recipe (`<recipe>-seed<k>`), `recipes.json` with their aggregates over seeds. Every number comes
+from the stored records, every figure has a numbered caption, conditions are named as a user types
+them (`slope`, `slope:grade=0.25`), and section 10 lists the command that produced each evaluation.
 """
 
 from __future__ import annotations
 
 import base64
 import dataclasses
+import itertools
 import json
 import math
 import platform
@@ -55,6 +57,9 @@ FORMATS = {"md": ("md",), "pdf": ("pdf",), "html": ("html",), "both": ("md", "pd
 MAX_COLUMNS = 4
 MAX_ROWS = 6
 FIGURE_DPI = 120
+# Policies named `<recipe>-seed<k>` are training seed k of a recipe; the recipe table aggregates them.
+SEED_POLICY = re.compile(r"(.+)-seed(\d+)")
+SEEDS_METHOD = "Student t over training seeds, n-1 df"
 
 
 class ReportError(ValueError):
@@ -198,12 +203,16 @@ def _p(p: float) -> str:
     return "-" if p is None or math.isnan(p) else ("<0.001" if p < 0.001 else f"{p:.3f}")
 
 
-def _mean_ci(values, scale: float = 1.0, digits: int = 2) -> str:
-    """Mean of `values` / `scale` with its t interval, e.g. "3.45 [3.30, 3.60]"; "-" when empty."""
-    m, lo, hi = mean_interval(np.asarray(values, dtype=float) / scale)
+def _interval(m: float, lo: float, hi: float, digits: int = 2) -> str:
+    """"3.45 [3.30, 3.60]"; the mean alone without an interval; "-" without a mean."""
     if math.isnan(m):
         return "-"
     return f"{m:.{digits}f}" if math.isnan(lo) else f"{m:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _mean_ci(values, scale: float = 1.0, digits: int = 2) -> str:
+    """Mean of `values` / `scale` with its t interval, e.g. "3.45 [3.30, 3.60]"; "-" when empty."""
+    return _interval(*mean_interval(np.asarray(values, dtype=float) / scale), digits=digits)
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
@@ -269,7 +278,7 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
 
 
 SENSITIVITY_CAPTION = (
-    "Table 2. Success: over all episodes, 95% Wilson interval. Retention: perturbed over nominal success on the "
+    "Table {n}. Success: over all episodes, 95% Wilson interval. Retention: perturbed over nominal success on the "
     "episodes that share seeds with the nominal run, with the score interval for a ratio of paired "
     "proportions (Tang, Tang & Chan 2003). McNemar p: exact two-sided test of perturbed against nominal "
     "success on those episodes. Holm 5%: whether success differs from nominal after Holm's correction "
@@ -277,6 +286,12 @@ SENSITIVITY_CAPTION = (
     "successful cycles only, with Student t 95% intervals. Rows follow the paper's order: nominal first "
     "(the reference of retention), then dynamic vehicle, slope, position noise 1r and 2r, orientation "
     "noise, mass, then any other condition; conditions are named as on the command line.")
+
+
+def _paired_success(e: Evaluation, nominal: Evaluation) -> tuple[np.ndarray, np.ndarray]:
+    """Success of `e` and of its nominal run over the episodes both ran, aligned by episode."""
+    pairs = e.records[["episode", "success"]].merge(nominal.records[["episode", "success"]], on="episode")
+    return pairs["success_x"].to_numpy(), pairs["success_y"].to_numpy()
 
 
 def sensitivity_rows(evals: list[Evaluation]) -> tuple[list[str], list[list[str]], int]:
@@ -305,8 +320,7 @@ def sensitivity_rows(evals: list[Evaluation]) -> tuple[list[str], list[list[str]
         ret, p, lower = "-", math.nan, False
         base = nominal.get((e.policy, e.seed))
         if base is not None:
-            pairs = r[["episode", "success"]].merge(base.records[["episode", "success"]], on="episode")
-            a, b = pairs["success_x"].to_numpy(), pairs["success_y"].to_numpy()
+            a, b = _paired_success(e, base)
             q, qlo, qhi = retention_score_interval(a, b)
             ret = f"{_pct(q)} ({_ci(qlo, qhi)})"
             p, lower = mcnemar_exact(a, b), a.mean() < b.mean()
@@ -320,6 +334,118 @@ def sensitivity_rows(evals: list[Evaluation]) -> tuple[list[str], list[list[str]
         row[7] = "-" if math.isnan(p_holm) else \
             f"{('lower' if lower else 'higher') if p_holm <= 0.05 else 'no'} ({_p(p_holm)})"
     return header, rows, int(np.sum(~np.isnan(adjusted)))
+
+
+RECIPES_CAPTION = (
+    "Table {n}. Recipes over training seeds. Policies named `<recipe>-seed<k>` are training seeds of one recipe; "
+    "a recipe with at least two of them in the store gets one row per condition, and its unit of comparison is "
+    "the seed. Per seed: the success rate over its episodes (listed in seed order; range: lowest-highest), its "
+    "retention (perturbed over nominal success on the episodes that share seeds with its own nominal run), and "
+    "its mean cycle time and q1-q4 energy over its successful cycles. Over seeds: their mean with a Student t "
+    "95% interval over seeds (n - 1 degrees of freedom; a seed without a successful cycle, or without a nominal "
+    "run for retention, is left out of that column). Its quantile is 12.7 with two seeds and 4.30 with three, so "
+    "these intervals are wide, and they are left unclipped where they pass 0 or 100%: they measure how far "
+    "training seeds differ, which the episode intervals of "
+    "Table {sensitivity} do not. Energy rel. to {reference}: the recipe's mean energy over seeds over the nominal "
+    "mean over seeds of recipe {reference} (its seeds' nominal runs, even a single one; '-' without any), a point "
+    "value. `recipes.json` holds these numbers, with each seed's.")
+
+
+def recipe_of(policy: str) -> tuple[str, int] | None:
+    """(recipe, training seed) of a policy named `<recipe>-seed<k>`; None for any other name."""
+    found = SEED_POLICY.fullmatch(policy)
+    return (found[1], int(found[2])) if found else None
+
+
+def _over_seeds(values: list[float]) -> dict:
+    """Per-seed values and their mean with its t interval over the seeds that have one (not nan)."""
+    m, lo, hi = mean_interval([v for v in values if not math.isnan(v)])
+    return {"per_seed": values, "mean": m, "low": lo, "high": hi}
+
+
+def _seed_outcome(e: Evaluation, nominal: Evaluation | None) -> dict:
+    """One training seed under one condition: success rate, retention (None for the nominal
+    condition, nan without a nominal run), means of cycle time and energy over successful cycles."""
+    ok = e.records[e.records["success"]]
+    retention = None if e.condition == "nominal" else (
+        math.nan if nominal is None else retention_score_interval(*_paired_success(e, nominal))[0])
+    return {"success": float(e.records["success"].mean()), "retention": retention,
+            "cycle_time_s": float(ok["cycle_time_s"].mean()) if len(ok) else math.nan,
+            "energy_q1_q4_J": float(ok["energy_q1_q4_J"].mean()) if len(ok) else math.nan}
+
+
+def recipe_aggregates(evals: list[Evaluation], reference: str) -> list[dict]:
+    """One row per (recipe, condition) for every recipe with at least two training seeds in the
+    store: each seed's numbers and their means over seeds with t intervals (`_over_seeds`), in
+    recipe order, then the paper's order of conditions; sampled designs left out. Energy relative
+    to `reference` (a recipe) divides by that recipe's nominal mean energy over its seeds."""
+    nominal = {(e.policy, e.seed): e for e in evals if e.condition == "nominal"}
+    groups: dict[tuple[str, str], list[tuple[int, Evaluation]]] = {}
+    for e in cells(evals):
+        if (found := recipe_of(e.policy)) is not None:
+            groups.setdefault((found[0], e.condition), []).append((found[1], e))
+    seeds: dict[str, set[int]] = {}
+    for (recipe, _), members in groups.items():
+        seeds.setdefault(recipe, set()).update(k for k, _ in members)
+    ref_energy = math.nan
+    rows = []
+    for (recipe, condition), members in sorted(groups.items(), key=lambda kv: (kv[0][0], condition_order(kv[1][0][1].label))):
+        members.sort(key=lambda m: m[0])
+        outcomes = [_seed_outcome(e, nominal.get((e.policy, e.seed))) for _, e in members]
+        row = {"recipe": recipe, "condition": members[0][1].label, "condition_key": condition,
+               "policies": [e.policy for _, e in members], "training_seeds": [k for k, _ in members],
+               "episodes": [len(e.records) for _, e in members]}
+        for name in ("success", "retention", "cycle_time_s", "energy_q1_q4_J"):
+            values = [o[name] for o in outcomes]
+            row[name] = None if values[0] is None else _over_seeds(values)
+        row["success"].update(min=min(row["success"]["per_seed"]), max=max(row["success"]["per_seed"]))
+        if recipe == reference and condition == "nominal":
+            ref_energy = row["energy_q1_q4_J"]["mean"]
+        if len(seeds[recipe]) >= 2:
+            rows.append(row)
+    for row in rows:
+        row["energy_rel_reference"] = row["energy_q1_q4_J"]["mean"] / ref_energy
+    return rows
+
+
+def recipe_rows(aggregates: list[dict], reference: str) -> tuple[list[str], list[list[str]]]:
+    """The recipe table of `recipe_aggregates`: success in percent, energy in kJ."""
+    header = ["recipe", "condition", "seeds", "success per seed", "success over seeds (%, 95% t CI)",
+              "range over seeds", "retention over seeds (%, 95% t CI)", "mean cycle time (s, 95% t CI)",
+              "mean q1-q4 energy (kJ, 95% t CI)", f"energy rel. to {reference}"]
+
+    def over(q: dict, scale: float, digits: int) -> str:
+        return _interval(q["mean"] / scale, q["low"] / scale, q["high"] / scale, digits)
+
+    rows = []
+    for a in aggregates:
+        s, rel = a["success"], a["energy_rel_reference"]
+        rows.append([a["recipe"], a["condition"], len(a["policies"]),
+                     " / ".join(f"{100 * x:.1f}" for x in s["per_seed"]) + "%", over(s, 0.01, 1),
+                     _ci(s["min"], s["max"]),
+                     "reference" if a["retention"] is None else over(a["retention"], 0.01, 1),
+                     over(a["cycle_time_s"], 1.0, 2), over(a["energy_q1_q4_J"], 1e3, 1),
+                     "-" if math.isnan(rel) else f"{rel:.2f}"])
+    return header, rows
+
+
+def _json_safe(x):
+    """`x` with nan and inf as None, so that the file is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_json_safe(v) for v in x]
+    return None if isinstance(x, float) and not math.isfinite(x) else x
+
+
+def write_recipes_json(aggregates: list[dict], reference: str, path: Path) -> Path:
+    path.write_text(json.dumps(_json_safe({
+        "unit": "training seed: policies named <recipe>-seed<k>", "method": SEEDS_METHOD, "level": 0.95,
+        "per_seed": {"success": "success rate over the seed's episodes",
+                     "retention": "perturbed over nominal success on the episodes shared with the seed's nominal run",
+                     "cycle_time_s": "mean over successful cycles", "energy_q1_q4_J": "mean over successful cycles"},
+        "reference": reference, "rows": aggregates}), indent=2) + "\n")
+    return path
 
 
 def jerk_rows(evals: list[Evaluation]) -> tuple[list[str], list[list[str]]]:
@@ -863,6 +989,7 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
     if fmt not in FORMATS:
         raise ReportError(f"format must be md, pdf, html, both (md and pdf) or all (md, pdf and html), got {fmt!r}")
     evals = load_store(results)
+    reference_recipe = (recipe_of(reference) or (reference,))[0]  # before `reference` falls back to a policy
     out, policies_dir = Path(out), Path(policies_dir)
     figs = out / "figures"
     figs.mkdir(parents=True, exist_ok=True)
@@ -877,6 +1004,7 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
           "on the command line (`--perturb`): a preset's name, or a kind with the parameters that differ "
           "from its defaults.", ""]
     counters: dict[int, int] = {}
+    tables = itertools.count(2)  # numbers of the captioned tables; Table 1 is the performance table
 
     def figure(section: int, name: str, alt: str, caption: str) -> None:
         k = counters[section] = counters.get(section, 0) + 1
@@ -892,9 +1020,14 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
         md += ["How each learned policy was trained:", ""] + [f"- {line}" for line in origins] + [""]
     md += ["## 2. Sensitivity (paper sec. IV-B)", ""]
     header, rows, tests = sensitivity_rows(evals)
-    md += [_table(header, rows), "", SENSITIVITY_CAPTION.format(m=tests), ""]
+    sensitivity_table = next(tables)
+    md += [_table(header, rows), "", SENSITIVITY_CAPTION.format(n=sensitivity_table, m=tests), ""]
     if all(row[4] == "reference" for row in rows):
         md += ["No perturbed evaluations in the store: the table holds the nominal rows only.", ""]
+    aggregates = recipe_aggregates(evals, reference_recipe)
+    if aggregates:
+        md += ["### Recipes over training seeds", "", _table(*recipe_rows(aggregates, reference_recipe)), "",
+               RECIPES_CAPTION.format(n=next(tables), sensitivity=sensitivity_table, reference=reference_recipe), ""]
 
     md += ["## 3. Energy of successful cycles (paper Fig. 3)", ""]
     if fig_energy(evals, figs / "energy.png"):
@@ -938,7 +1071,7 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
         md += [f"No stored trajectories for {_names(missing)}.", ""]
     header, rows = jerk_rows(evals)
     if rows:
-        md += [_table(header, rows), "", "Table 3. Boom-tip kinematics over the stored nominal trajectories of each "
+        md += [_table(header, rows), "", f"Table {next(tables)}. Boom-tip kinematics over the stored nominal trajectories of each "
                "policy: means over episodes of the mean speed and of the RMS acceleration and jerk; peak speed over "
                "all of them.", ""]
 
@@ -1088,6 +1221,8 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
         written["pdf"] = write_pdf(text, out / "report.pdf", base=out)
     if "html" in wanted:
         written["html"] = write_html(text, out / "report.html", base=out)
+    if aggregates:
+        written["recipes"] = write_recipes_json(aggregates, reference_recipe, out / "recipes.json")
     return written
 
 

@@ -385,3 +385,62 @@ def test_learning_curves_for_every_run_and_success_only_without_a_curriculum(tmp
     assert "Training curves of A, A-seed1 and B" in caption
     assert "Right axis: the curriculum lesson of A." in caption
     assert "A-seed1 and B had no curriculum" in caption and "success only" in caption
+
+
+@pytest.fixture(scope="module")
+def seed_store(tmp_path_factory):
+    """Recipe X with three training seeds (9, 8 and 10 of 10 nominal successes, and a slope run each),
+    recipe A with two (the default reference), Y with one, and a policy X outside any recipe."""
+    root = tmp_path_factory.mktemp("seeds")
+    rng = np.random.default_rng(2)
+    slope = [{"kind": "slope", "grade": 0.176, "heading_deg": 0.0}]
+    frames = {}
+    for policy, k, kj in (("X-seed1", 9, 10.0), ("X-seed2", 8, 12.0), ("X-seed3", 10, 11.0), ("A-seed1", 10, 20.0),
+                          ("A-seed2", 9, 22.0), ("Y-seed1", 7, 5.0), ("X", 2, 5.0)):
+        frames[(policy, "nominal")] = _store(root, policy, "nominal", [], _records(10, k, rng, kj), traj=False)
+    for policy, k in (("X-seed1", 6), ("X-seed2", 8), ("X-seed3", 3)):
+        frames[(policy, "slope")] = _store(root, policy, "slope_grade=0.176_heading_deg=0.0", slope,
+                                           _records(10, k, rng, 10.0), traj=False)
+    written = build_report(root, root / "report", fmt="md", policies_dir=root / "none", render=False)
+    return frames, (root / "report" / "report.md").read_text(), written
+
+
+def test_recipes_over_training_seeds_aggregate_seed_success_with_a_t_interval(seed_store):
+    frames, md, written = seed_store
+    table = md.split("### Recipes over training seeds")[1].split("## 3.")[0]
+    assert md.index("Table 2. Success") < md.index("### Recipes over training seeds")  # right after Table 2
+    assert "Table 3. Recipes over training seeds" in table and "Student t" in table
+    row = _row(table, ["X", "nominal"])
+    assert row[2:6] == ["3", "90.0 / 80.0 / 100.0%", "90.0 [65.2, 114.8]", "80.0-100.0%"]  # 0.9 +- 0.2484
+    assert row[6] == "reference"
+    energies = [frames[(f"X-seed{k}", "nominal")] for k in (1, 2, 3)]
+    energies = [f.loc[f["success"], "energy_q1_q4_J"].mean() for f in energies]
+    assert row[8] == "{:.1f} [{:.1f}, {:.1f}]".format(*mean_interval(np.array(energies) / 1e3))
+    ref = np.mean([f.loc[f["success"], "energy_q1_q4_J"].mean()
+                   for f in (frames[("A-seed1", "nominal")], frames[("A-seed2", "nominal")])])
+    assert row[9] == f"{np.mean(energies) / ref:.2f}"  # the reference is recipe A, not the policy A-seed1
+    retention = [retention_score_interval(frames[(f"X-seed{k}", "slope")]["success"].to_numpy(),
+                                          frames[(f"X-seed{k}", "nominal")]["success"].to_numpy())[0]
+                 for k in (1, 2, 3)]
+    assert _row(table, ["X", "slope"])[6] == "{:.1f} [{:.1f}, {:.1f}]".format(
+        *mean_interval(100 * np.array(retention)))
+    assert _row(table, ["A", "nominal"])[2] == "2"
+    # One seed is no aggregate, and X (no -seed<k>) is not one of X's seeds.
+    assert not re.search(r"^\| Y \|", table, flags=re.M)
+    assert re.findall(r"^\| (\w+) \| (\w+) \|", table, flags=re.M)[1:] == [("A", "nominal"), ("X", "nominal"),
+                                                                         ("X", "slope")]
+    saved = json.loads(written["recipes"].read_text())
+    assert saved["method"] == "Student t over training seeds, n-1 df" and saved["reference"] == "A"
+    x = next(r for r in saved["rows"] if r["recipe"] == "X" and r["condition"] == "nominal")
+    assert x["policies"] == ["X-seed1", "X-seed2", "X-seed3"] and x["training_seeds"] == [1, 2, 3]
+    assert x["success"]["per_seed"] == [0.9, 0.8, 1.0] and x["success"]["mean"] == pytest.approx(0.9)
+    assert x["success"]["high"] - x["success"]["mean"] == pytest.approx(4.302653 * 0.1 / math.sqrt(3), abs=1e-5)
+    assert x["retention"] is None
+    assert {r["recipe"] for r in saved["rows"]} == {"A", "X"}
+
+
+def test_no_recipe_table_without_two_seeds_of_a_recipe(store):
+    _, out, written = store
+    md = (out / "report.md").read_text()
+    assert "Recipes over training seeds" not in md and "recipes" not in written
+    assert "Table 3. Boom-tip kinematics" in md  # the tables after it keep their numbers
