@@ -61,6 +61,12 @@ class CranePhysics:
             p.edit_spec(spec)
         self.model = m = spec.compile()
         self.data = mujoco.MjData(m)
+        # Views into the MjData buffers (allocated once with `data`), read every substep: an
+        # attribute lookup through the bindings costs as much as the arithmetic on six numbers.
+        d = self.data
+        self._force, self._velocity, self._qvel = d.actuator_force, d.actuator_velocity, d.qvel
+        self._length, self._qpos = d.actuator_length, d.qpos
+        self._xpos, self._xquat, self._xmat, self._site_xpos = d.xpos, d.xquat, d.xmat, d.site_xpos
         self.log_length_m = float(2 * m.geom("log").size[1])  # a perturbation may change it
         self.substeps = int(round(TIME_STEP_S / m.opt.timestep))
         self.kinematics = CraneKinematics(m)
@@ -117,6 +123,7 @@ class CranePhysics:
         self._pair_flags = np.zeros((m.ngeom, m.ngeom), np.int32)
         for bit, table in pairs.items():
             self._pair_flags |= np.where(table | table.T, bit, 0).astype(np.int32)
+        self._pair_table = self._pair_flags.tolist()  # nested lists: a contact's lookup without numpy
         # The claws' collision bits (forwarder.xml): the plane collides with them from a lesson on.
         self._claw_mask = int(np.bitwise_or.reduce(m.geom_contype[is_claw_r | is_claw_l]))
         self.vehicle_free = bool(m.body_jntnum[self.vehicle_body])  # the dynamic-vehicle preset
@@ -130,6 +137,9 @@ class CranePhysics:
         self.u = np.zeros(len(ACTUATORS))  # the rate-limited target speeds sent to the servos
         self.work = np.zeros(len(ACTUATORS))  # positive work of each motor since `start`
         self._power = np.zeros((self.substeps, len(ACTUATORS)))
+        self._power_rows = list(self._power)
+        self._v = np.empty(len(ACTUATORS))
+        self._ratio = np.empty(len(ACTUATORS))
         self.calibrate()
 
     # -- calibration, from the model itself ----------------------------------------------------
@@ -270,13 +280,16 @@ class CranePhysics:
         else:
             d.ctrl[self.act_ids] = self.u
         power = self._power  # (substeps, actuators): f * v after each substep
-        for i in range(self.substeps):
-            mujoco.mj_step(m, d)
-            np.multiply(d.actuator_force, d.actuator_velocity, out=power[i])
-            v = d.qvel.take(self.act_dofs)
-            ratio = (v * self._inv_flow_limit).tolist()
-            if max(ratio) > 1.0 or min(ratio) < -1.0:
-                self._limit_speed(v)
+        force, velocity, qvel, dofs, v, ratio, inv = (self._force, self._velocity, self._qvel, self.act_dofs,
+                                                      self._v, self._ratio, self._inv_flow_limit)
+        step = mujoco.mj_step
+        for row in self._power_rows:
+            step(m, d)
+            np.multiply(force, velocity, out=row)
+            qvel.take(dofs, out=v)
+            r = np.multiply(v, inv, out=ratio).tolist()
+            if max(r) > 1.0 or min(r) < -1.0:
+                self._limit_speed(v.copy())
         np.maximum(power, 0.0, out=power)
         self.work += power.sum(axis=0) * m.opt.timestep
 
@@ -305,11 +318,12 @@ class CranePhysics:
 
     def contacts(self) -> tuple[int, np.ndarray]:
         """The OR of the current contacts' pair flags, and each contact's flags."""
-        g = self.data.contact.geom
-        if not len(g):
-            return 0, np.zeros(0, np.int32)
-        pair = self._pair_flags[g[:, 0], g[:, 1]]
-        return int(np.bitwise_or.reduce(pair)), pair
+        table = self._pair_table
+        pair = [table[a][b] for a, b in self.data.contact.geom.tolist()]
+        flags = 0
+        for bits in pair:
+            flags |= bits
+        return flags, np.array(pair, np.int32)
 
     def normal_force(self, contacts: np.ndarray) -> float:
         """Summed normal force (N) of the contacts with indices `contacts`."""
@@ -322,7 +336,7 @@ class CranePhysics:
 
     def at_force_limit(self) -> bool:
         """A boom motor q1-q3 at a range limit presses with maximum force."""
-        qpos, force = self.data.qpos, self.data.actuator_force
+        qpos, force = self._qpos, self._force
         for (j, a, lo, hi), saturated in zip(self._limits, self._saturated):
             q = qpos[j]
             if (q <= lo or q >= hi) and abs(force[a]) >= saturated:
@@ -340,36 +354,42 @@ class CranePhysics:
         """(x, y, z, vx, vy, vz) of the boom tip, world frame."""
         vel = np.empty(6)
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.tip_site, vel, 0)
-        return np.concatenate([self.data.site_xpos[self.tip_site], vel[3:]])
+        vel[:3] = self._site_xpos[self.tip_site]
+        return vel
 
     def sense(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Fill the sensed columns 0-24 of an observation frame (see `cranebench.observation`);
         return the boom tip and the grapple's x axis in the vehicle frame, for derived features."""
-        d = self.data
         ids = self.act_ids
+        xpos, xquat, xmat, site_xpos = self._xpos, self._xquat, self._xmat, self._site_xpos
         if self.vehicle_free:  # the vehicle frame moves: express the log in it
-            vpos = d.xpos[self.vehicle_body]
-            vrot = d.xmat[self.vehicle_body].reshape(3, 3)
-            frame[0:3] = vrot.T @ (d.xpos[self.log_body] - vpos)
-            vq = d.xquat[self.vehicle_body]
-            mujoco.mju_mulQuat(frame[3:7], np.array([vq[0], -vq[1], -vq[2], -vq[3]]), d.xquat[self.log_body])
-            tip = vrot.T @ (d.site_xpos[self.tip_site] - vpos)
-            gx = vrot.T @ d.xmat[self.grapple_body][0:9:3]
+            vpos = xpos[self.vehicle_body]
+            vrot = xmat[self.vehicle_body].reshape(3, 3)
+            frame[0:3] = vrot.T @ (xpos[self.log_body] - vpos)
+            vq = xquat[self.vehicle_body]
+            mujoco.mju_mulQuat(frame[3:7], np.array([vq[0], -vq[1], -vq[2], -vq[3]]), xquat[self.log_body])
+            tip = vrot.T @ (site_xpos[self.tip_site] - vpos)
+            gx = vrot.T @ xmat[self.grapple_body][0:9:3]
         else:  # the fixed vehicle's frame is the world frame (a test keeps them equal)
-            frame[0:3] = d.xpos[self.log_body]
-            frame[3:7] = d.xquat[self.log_body]
-            tip = d.site_xpos[self.tip_site]
-            gx = d.xmat[self.grapple_body][0:9:3]
+            frame[0:3] = xpos[self.log_body]
+            frame[3:7] = xquat[self.log_body]
+            tip = site_xpos[self.tip_site]
+            gx = xmat[self.grapple_body][0:9:3]
         if frame[3] < 0:
             frame[3:7] *= -1.0
-        frame[7:13] = d.actuator_length.take(ids)
-        frame[13:19] = d.actuator_velocity.take(ids)
-        frame[19:25] = d.actuator_force.take(ids) * self._inv_force_limit
+        if self._sequential_act:
+            frame[7:13] = self._length
+            frame[13:19] = self._velocity
+            np.multiply(self._force, self._inv_force_limit, out=frame[19:25])
+        else:
+            frame[7:13] = self._length.take(ids)
+            frame[13:19] = self._velocity.take(ids)
+            frame[19:25] = self._force.take(ids) * self._inv_force_limit
         return tip, gx
 
     def yaw_error(self) -> float:
         """Angle (rad, 0..pi/2) between the grapple's x axis and the log's axis in the horizontal plane."""
-        grapple, log = self.data.xmat[self.grapple_body], self.data.xmat[self.log_body]
+        grapple, log = self._xmat[self.grapple_body], self._xmat[self.log_body]
         g0, g1, l0, l1 = grapple.item(0), grapple.item(3), log.item(0), log.item(3)
         ang = abs(math.atan2(g0 * l1 - g1 * l0, g0 * l0 + g1 * l1))
         return min(ang, math.pi - ang)
