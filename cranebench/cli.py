@@ -47,7 +47,7 @@ def _command_line() -> str:
 @app.command()
 def demo(
     episodes: Annotated[int, typer.Option(help="Episodes to run.")] = 20,
-    seed: Annotated[int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")] = 0,
+    seed: Annotated[int, typer.Option(help="Base seed; episodes are seeded as `cranebench eval scripted --seed` seeds them.")] = 0,
 ) -> None:
     """Run the scripted controller on the full task and print success rate, cycle time and energy."""
     from cranebench.demo import run_demo

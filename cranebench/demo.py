@@ -8,26 +8,24 @@ from rich.table import Table
 
 from cranebench.controllers import ScriptedController
 from cranebench.env import CraneGraspEnv
+from cranebench.episodes import ControllerActor, run_episode
+from cranebench.seeding import episode_seed
 
 
 def run_demo(episodes: int, seed: int, console: Console) -> dict:
+    """`episodes` episodes seeded as `cranebench eval scripted --seed SEED` seeds them."""
     env = CraneGraspEnv()
-    controller = ScriptedController(env.model)
+    actor = ControllerActor(ScriptedController(env.model))
     outcomes, times, energies = [], [], []
     for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        controller.reset()
-        done = False
-        while not done:
-            obs, _, terminated, truncated, info = env.step(controller.predict(obs))
-            done = terminated or truncated
+        info = run_episode(env, actor, episode_seed(seed, i))
         outcomes.append(info["termination"])
         if info["success"]:
             times.append(info["cycle_time_s"])
             energies.append(info["energy_q1_q4_J"])
     env.close()
     success = len(times) / episodes
-    table = Table(title=f"Scripted controller, full task (3 m log on the ground), {episodes} episodes, seeds {seed}..{seed + episodes - 1}")
+    table = Table(title=f"Scripted controller, full task (3 m log on the ground), {episodes} episodes, seed {seed}")
     table.add_column("success rate")
     table.add_column("mean cycle time (s)")
     table.add_column("mean q1-q4 energy (kJ)")

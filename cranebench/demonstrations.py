@@ -19,6 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cranebench.episodes import run_episode
+from cranebench.seeding import DEMONSTRATIONS, demo_seed, stream_rng
+
 NOISE_LEVELS = (0.0, 0.15, 0.3)  # std of the executed-action noise, cycled over episodes
 
 
@@ -28,11 +31,6 @@ class Demonstrations:
     actions: np.ndarray  # (n, 6) the controller's clean actions
     episodes: int
     successes: int
-
-
-def demo_seed(seed: int, episode: int) -> int:
-    """Seed of demonstration episode `episode`: a stream apart from evaluation and training seeds."""
-    return int(np.random.SeedSequence([seed, episode, 0xDE70]).generate_state(1)[0])
 
 
 def actor_parameters(policy) -> list:
@@ -65,6 +63,25 @@ def progress_line(description: str, total: int, unit: str, every: int, show: boo
     yield update
 
 
+class _Dart:
+    """The expert's actor: records each observation and the expert's clean label, and executes the
+    label with Gaussian noise of std `sigma` (none at 0), clipped to the action box."""
+
+    def __init__(self, expert, rng: np.random.Generator):
+        self.expert, self.rng, self.sigma = expert, rng, 0.0
+        self.obs: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+
+    def reset(self, seed: int) -> None:
+        self.expert.reset()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        label = self.expert.predict(obs)
+        self.obs.append(obs)
+        self.labels.append(label)
+        return np.clip(label + self.rng.normal(0.0, self.sigma, label.shape), -1.0, 1.0) if self.sigma else label
+
+
 def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int, show: bool = False,
             every: int = 50, profile: str = "reference") -> Demonstrations:
     """Roll out the scripted controller (`profile`: a `cranebench.controllers.PROFILES` key) for
@@ -74,26 +91,16 @@ def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int, show
     from cranebench.env import CraneGraspEnv
 
     env = CraneGraspEnv(lesson=lesson, **env_kwargs)
-    expert = ScriptedController(env.model, profile)
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDE70]))
-    obs_rows, act_rows, successes = [], [], 0
+    actor = _Dart(ScriptedController(env.model, profile), stream_rng(seed, DEMONSTRATIONS))
+    successes = 0
     with progress_line("demonstrations", episodes, "episodes", every, show) as update:
         for k in range(episodes):
-            sigma = NOISE_LEVELS[k % len(NOISE_LEVELS)]
-            obs, _ = env.reset(seed=demo_seed(seed, k))
-            expert.reset()
-            done = False
-            while not done:
-                label = expert.predict(obs)
-                obs_rows.append(obs)
-                act_rows.append(label)
-                executed = np.clip(label + rng.normal(0.0, sigma, label.shape), -1.0, 1.0) if sigma else label
-                obs, _, terminated, truncated, info = env.step(executed)
-                done = terminated or truncated
+            actor.sigma = NOISE_LEVELS[k % len(NOISE_LEVELS)]
+            info = run_episode(env, actor, demo_seed(seed, k))
             successes += bool(info["success"])
             update(k + 1, f"{successes} successes")
     env.close()
-    return Demonstrations(np.asarray(obs_rows, np.float32), np.asarray(act_rows, np.float32), episodes, successes)
+    return Demonstrations(np.asarray(actor.obs, np.float32), np.asarray(actor.labels, np.float32), episodes, successes)
 
 
 def fit_normalizer(venv, demos: Demonstrations) -> None:

@@ -35,6 +35,7 @@ from cranebench.physics import (
     TIME_STEP_S,
     CranePhysics,
 )
+from cranebench.seeding import PERTURBATIONS, stream_rng
 
 __all__ = ["CraneGraspEnv", "ACTION_REPEAT", "MAX_TIME_STEPS", "TIME_STEP_S", "RATE_LIMIT_FRACTION",
            "LOG_RADIUS_M", "FRAME_SIZE", "OBS_LOG_POS", "OBS_LOG_QUAT", "OBS_ACT_POS", "OBS_ACT_VEL",
@@ -294,7 +295,7 @@ class CraneGraspEnv(gym.Env):
             raise RuntimeError(f"lesson {lesson.index}: no log placement clear of the vehicle")
         physics.place(q, xy, yaw, self._support_z, lesson.plane_claw_collision)
         if seed is not None:  # a stream of its own, so perturbations leave the nominal draws alone
-            self._perturb_rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9E3779B9]))
+            self._perturb_rng = stream_rng(seed, PERTURBATIONS)
         self.perturbation_state = {}
         self.perturbation_values = {}
         for p in self.perturbations:

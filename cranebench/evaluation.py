@@ -49,6 +49,7 @@ from cranebench import ENV_ID, __version__
 from cranebench.model import ACTUATORS
 from cranebench.perturbations import Perturbation, parse_spec
 from cranebench.policies import BatchActor, PolicyRef, resolve
+from cranebench.seeding import episode_seed
 from cranebench.stats import (
     MCNEMAR,
     MEAN_T,
@@ -124,10 +125,6 @@ def require_ray() -> None:
         import ray  # noqa: F401
     except ImportError:
         raise EvaluationError(f"--backend ray needs Ray, which is not installed: {RAY_INSTALL}") from None
-
-
-def episode_seed(seed: int, episode: int) -> int:
-    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
 
 def condition_key(perturbations: tuple[Perturbation, ...]) -> str:

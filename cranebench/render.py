@@ -5,8 +5,28 @@ from __future__ import annotations
 from pathlib import Path
 
 from cranebench.env import ACTION_REPEAT, TIME_STEP_S, CraneGraspEnv
-from cranebench.evaluation import episode_seed
+from cranebench.episodes import SlotActor, run_episode
 from cranebench.policies import BatchActor, resolve
+from cranebench.seeding import episode_seed
+
+
+class _Filming:
+    """An actor that renders a frame before every `every`-th decision of the actor it wraps."""
+
+    def __init__(self, actor, env, every: int, frames: list):
+        self.actor, self.env, self.every, self.frames, self.k = actor, env, every, frames, 0
+
+    def reset(self, seed: int) -> None:
+        self.k = 0
+        self.actor.reset(seed)
+
+    def act(self, obs):
+        from PIL import Image
+
+        if self.k % self.every == 0:
+            self.frames.append(Image.fromarray(self.env.render()))
+        self.k += 1
+        return self.actor.act(obs)
 
 
 def render_gif(policy: str, perturbations: tuple, episodes: int, seed: int, out: Path, fps: int,
@@ -15,22 +35,13 @@ def render_gif(policy: str, perturbations: tuple, episodes: int, seed: int, out:
     from PIL import Image
 
     ref = resolve(policy)
-    actor = BatchActor(ref)
     env = CraneGraspEnv(perturbations=perturbations, render_mode="rgb_array", width=width, height=height,
                         n_stack=ref.n_stack)
     every = max(1, round(1.0 / (fps * TIME_STEP_S * ACTION_REPEAT)))
     frames, outcomes = [], []
+    actor = _Filming(SlotActor(BatchActor(ref)), env, every, frames)
     for i in range(episodes):
-        s = episode_seed(seed, i)
-        obs, _ = env.reset(seed=s)
-        actor.reset(0, s)
-        k, done = 0, False
-        while not done:
-            if k % every == 0:
-                frames.append(Image.fromarray(env.render()))
-            obs, _, term, trunc, info = env.step(actor.act([0], obs[None])[0])
-            done = term or trunc
-            k += 1
+        info = run_episode(env, actor, episode_seed(seed, i))
         frames.append(Image.fromarray(env.render()))
         outcomes.append(f"episode {i}: {info['termination']} at {info['cycle_time_s']:.1f} s")
     env.close()

@@ -44,6 +44,7 @@ import numpy as np
 import pandas as pd
 
 from cranebench.perturbations import KINDS, Perturbation, PerturbationError, parse_spec
+from cranebench.seeding import BOOTSTRAP, derive_seed
 
 METHODS = ("sobol", "morris")
 OUTPUTS = (("success", "success"), ("cycle_time_s", "cycle time (s), successful episodes"),
@@ -354,7 +355,7 @@ def analyze(frame: pd.DataFrame, design: dict, resamples: int = RESAMPLES, conf_
 def bootstrap_seed(seed: int) -> int:
     """The seed of SALib's bootstrap, from the design's; never 0, which SALib's Sobol analysis
     (1.6) takes for no seed at all."""
-    return int(np.random.SeedSequence([seed, 0x5A1B]).generate_state(1)[0]) or 1
+    return derive_seed(seed, BOOTSTRAP) or 1
 
 
 def write_analysis(analysis: dict, folder: Path) -> Path:

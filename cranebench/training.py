@@ -28,12 +28,13 @@ from cranebench.artifacts import (
     STATE_FILE,
 )
 from cranebench.controllers import PROFILES
+from cranebench.episodes import ModelActor, run_episode
+from cranebench.seeding import checkpoint_seed
 
 __all__ = ["TrainConfig", "train", "train_or_resume", "train_seeds", "make_vec_env", "BEST_DIR", "MODEL_FILE",
            "NORM_FILE", "CONFIG_FILE", "LOG_FILE", "EVAL_FILE", "META_FILE", "STATE_FILE", "DEMO_FILE", "POLICIES_DIR"]
 
 EVAL_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_cycle_time_s", "mean_energy_J")
-EVAL_SEED = 900_000  # evaluation episodes use seeds EVAL_SEED + i, the same at every checkpoint
 LOG_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_return", "lesson",
                "plane_height_m", "mean_energy_J", "limit_force_rate", "bunk_collision_rate", "timeout_rate")
 
@@ -245,15 +246,11 @@ def sb3_logger(config: TrainConfig, run_dir: Path):
 
 def evaluate_deterministic(model, venv, env, episodes: int) -> dict:
     """Success, cycle time and energy of the deterministic policy in `env` (the full task),
-    observations normalized by `venv`'s statistics, episodes seeded EVAL_SEED + i."""
+    observations normalized by `venv`'s statistics, episodes seeded `cranebench.seeding.checkpoint_seed(i)`."""
+    actor = ModelActor(model, venv)
     successes, cycles, energies = 0, [], []
     for i in range(episodes):
-        obs, _ = env.reset(seed=EVAL_SEED + i)
-        done = False
-        while not done:
-            action, _ = model.predict(venv.normalize_obs(obs[None]), deterministic=True)
-            obs, _, terminated, truncated, info = env.step(action[0])
-            done = terminated or truncated
+        info = run_episode(env, actor, checkpoint_seed(i))
         if info["success"]:
             successes += 1
             cycles.append(info["cycle_time_s"])

@@ -40,6 +40,7 @@ import numpy as np
 import pandas as pd
 
 from cranebench.perturbations import PerturbationError, parse_spec
+from cranebench.seeding import SEARCH, stream_rng
 from cranebench.sensitivity import (
     KEY_MAX,
     ParamRange,
@@ -209,7 +210,7 @@ def worst_case(config, budget: int, run=None, on_generation=None) -> tuple[pd.Da
     else:
         import cma
 
-        rng = np.random.default_rng(np.random.SeedSequence([search.seed, 0xC3A]))
+        rng = stream_rng(search.seed, SEARCH)
         options = {"bounds": [0.0, 1.0], "popsize": search.popsize, "seed": search.seed + 1, "verbose": -9,
                    "randn": lambda *shape: rng.standard_normal(shape),
                    # the search runs its budget out: no stop on flat or stagnant fitness
