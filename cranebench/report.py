@@ -927,29 +927,38 @@ def fig_sensitivity_scatter(e: Evaluation, analysis: dict, path: Path) -> bool:
     return _finish(fig, path)
 
 
+class _Snapshots:
+    """An actor that renders the env before the first decision at or after each of `times`."""
+
+    def __init__(self, actor, env, times, period_s: float):
+        self.actor, self.env, self.want, self.period_s = actor, env, list(times), period_s
+        self.frames: list = []
+        self.t = 0.0
+
+    def reset(self, seed: int) -> None:
+        self.actor.reset(seed)
+
+    def act(self, obs):
+        while self.want and self.t >= self.want[0] - 1e-9:
+            self.frames.append((self.want.pop(0), self.env.render()))
+        self.t += self.period_s
+        return self.actor.act(obs)
+
+
 def fig_sequence(policy: str, seed: int, path: Path, times=SEQUENCE_TIMES_S) -> bool:
     """Frames of one cycle of `policy` at `times`, rendered offscreen."""
     from cranebench.env import ACTION_REPEAT, TIME_STEP_S, CraneGraspEnv
+    from cranebench.episodes import SlotActor, run_episode
     from cranebench.policies import BatchActor, resolve
 
     plt = _plt()
     ref = resolve(policy)
-    actor = BatchActor(ref)
     env = CraneGraspEnv(render_mode="rgb_array", width=480, height=360, n_stack=ref.n_stack)
-    obs, _ = env.reset(seed=seed)
-    actor.reset(0, seed)
-    frames, want = [], list(times)
-    t = 0.0
-    done = False
-    while want and not done:
-        if t >= want[0] - 1e-9:
-            frames.append((want.pop(0), env.render()))
-            continue
-        obs, _, term, trunc, _ = env.step(actor.act([0], obs[None])[0])
-        t += TIME_STEP_S * ACTION_REPEAT
-        done = term or trunc
-    if done and want:
-        frames.append((t, env.render()))
+    actor = _Snapshots(SlotActor(BatchActor(ref)), env, times, TIME_STEP_S * ACTION_REPEAT)
+    run_episode(env, actor, seed)
+    frames = actor.frames
+    if actor.want:  # the episode ended before the last time: its last state
+        frames.append((actor.t, env.render()))
     env.close()
     fig, axes = plt.subplots(1, len(frames), figsize=(2.4 * len(frames), 2.2))
     for ax, (ts, img) in zip(np.atleast_1d(axes), frames):
