@@ -46,6 +46,9 @@ PAPER_RETENTION = {
     "D": {"dynamic-vehicle": "42%", "slope": "25-45%", "position-noise-1r": ">= 98%", "position-noise-2r": ">= 90%",
           "orientation-noise": ">= 96%", "mass": ">= 96%"},
 }
+# The paper's policy each of ours is compared with: a policy `<recipe>-seed<k>` is its recipe's;
+# the energy recipe E (`cranebench train --energy`) with the paper's D, its best energy policy.
+PAPER_COUNTERPART = {"E": "D"}
 SEQUENCE_TIMES_S = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0)  # paper Fig. 6
 # The paper's order of conditions (sec. IV-B); anything else follows, sorted by name and value.
 PAPER_ORDER = ("nominal", "dynamic-vehicle", "slope", "position-noise-1r", "position-noise-2r",
@@ -243,12 +246,13 @@ def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path
         steps = meta.get("steps")
         if steps and meta.get("demo_samples"):
             steps = f"{steps:,} + {meta['demo_samples']:,} demo"
-        paper = PAPER_PERFORMANCE.get(name)
+        counterpart = paper_counterpart(name)
+        paper = PAPER_PERFORMANCE.get(counterpart)
         rows.append([name, n, _pct(k / n), _ci(*wilson_interval(k, n)), _mean_ci(ok["cycle_time_s"]),
                      f"{energy / ref_energy:.2f}" if k and ref_energy == ref_energy else "-",
                      _mean_ci(ok["energy_q1_q4_J"], 1e3, 1),
                      (steps if isinstance(steps, str) else f"{steps:,}") if steps else "-",
-                     " / ".join(str(v) for v in paper) if paper else "-"])
+                     f"{counterpart}: " + " / ".join(str(v) for v in paper) if paper else "-"])
     return header, rows
 
 
@@ -325,7 +329,7 @@ def sensitivity_rows(evals: list[Evaluation]) -> tuple[list[str], list[list[str]
             ret = f"{_pct(q)} ({_ci(qlo, qhi)})"
             p, lower = mcnemar_exact(a, b), a.mean() < b.mean()
         rows.append([e.policy, e.label, n, f"{_pct(k / n)} ({_ci(lo, hi)})", ret,
-                     PAPER_RETENTION.get(e.policy, {}).get(e.label, "-"), _p(p), lower, *time_energy])
+                     _paper_retention(e.policy, e.label), _p(p), lower, *time_energy])
         pvalues.append(p)
         tested.append(rows[-1])
     adjusted = holm(pvalues)
@@ -355,6 +359,19 @@ def recipe_of(policy: str) -> tuple[str, int] | None:
     """(recipe, training seed) of a policy named `<recipe>-seed<k>`; None for any other name."""
     found = SEED_POLICY.fullmatch(policy)
     return (found[1], int(found[2])) if found else None
+
+
+def _paper_retention(policy: str, label: str) -> str:
+    counterpart = paper_counterpart(policy)
+    value = PAPER_RETENTION.get(counterpart, {}).get(label)
+    return f"{counterpart}: {value}" if value else "-"
+
+
+def paper_counterpart(policy: str) -> str:
+    """The paper's policy that `policy` (or its recipe) is compared with (`PAPER_COUNTERPART`)."""
+    recipe = recipe_of(policy)
+    name = recipe[0] if recipe else policy
+    return PAPER_COUNTERPART.get(name, name)
 
 
 def _over_seeds(values: list[float]) -> dict:

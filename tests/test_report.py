@@ -96,7 +96,7 @@ def test_tables_equal_numbers_from_the_records(store):
     r, lo, hi = retention_score_interval(slope["success"].to_numpy(), a["success"].to_numpy())
     row = _row(md, ["A", "slope"])
     assert row[4] == f"{100 * r:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}%)"
-    assert row[5] == "51%"  # the paper's value beside ours
+    assert row[5] == "A: 51%"  # the paper's value beside ours, named by its policy
     # Exact McNemar p per cell, and Holm over the table's four cells (slope and three sweep points).
     cells = [frames[("A", "slope")]] + [frames[("A", f"sweep{g}")] for g in (0.0, 0.1, 0.2)]
     p = [mcnemar_exact(c["success"].to_numpy(), a["success"].to_numpy()[:len(c)]) for c in cells]
@@ -444,3 +444,13 @@ def test_no_recipe_table_without_two_seeds_of_a_recipe(store):
     md = (out / "report.md").read_text()
     assert "Recipes over training seeds" not in md and "recipes" not in written
     assert "Table 3. Boom-tip kinematics" in md  # the tables after it keep their numbers
+
+
+def test_seed_policies_are_compared_with_their_recipes_paper_counterpart():
+    from cranebench.report import _paper_retention, paper_counterpart
+
+    assert paper_counterpart("A-seed2") == "A"
+    assert paper_counterpart("E-seed1") == "D"  # the energy recipe against the paper's best energy policy
+    assert paper_counterpart("scripted") == "scripted"
+    assert _paper_retention("E-seed3", "dynamic-vehicle") == "D: 42%"
+    assert _paper_retention("scripted", "dynamic-vehicle") == "-"
