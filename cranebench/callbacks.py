@@ -8,7 +8,6 @@ checkpoint records both.
 from __future__ import annotations
 
 import csv
-import os
 import shutil
 import sys
 import time
@@ -17,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+from cranebench.store import atomic_path
 
 
 class RunProgress:
@@ -127,8 +128,8 @@ class CheckpointCallback(BaseCallback):
             best_dir = self.run_dir / BEST_DIR
             best_dir.mkdir(exist_ok=True)
             for name in (MODEL_FILE, NORM_FILE, STATE_FILE):
-                shutil.copyfile(self.run_dir / name, best_dir / (name + ".tmp"))
-                os.replace(best_dir / (name + ".tmp"), best_dir / name)
+                with atomic_path(best_dir / name) as tmp:
+                    shutil.copyfile(self.run_dir / name, tmp)
         return True
 
 

@@ -61,6 +61,8 @@ from cranebench.stats import (
     wilson_interval,
 )
 from cranebench.store import (
+    atomic_path,
+    atomic_write_text,
     provenance,
     provenance_mismatch,
     with_store_columns,
@@ -250,10 +252,8 @@ def simulate(config: EvalConfig, ref: PolicyRef, episodes: list[int], emit, aliv
 
 
 def _write_trace(traj_dir: Path, episode: int, trace: pd.DataFrame) -> None:
-    path = Path(traj_dir) / f"episode_{episode:06d}.parquet"
-    tmp = path.with_suffix(".tmp")
-    trace.to_parquet(tmp, index=False)
-    os.replace(tmp, path)
+    with atomic_path(Path(traj_dir) / f"episode_{episode:06d}.parquet") as tmp:
+        trace.to_parquet(tmp, index=False)
 
 
 def _worker(config: EvalConfig, ref: PolicyRef, episodes: list[int], out: mp.Queue, traj_dir: str,
@@ -410,12 +410,6 @@ def _read_records(path: Path) -> list[dict]:
     return records
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def run_evaluation(config: EvalConfig, progress=None, command: str | None = None) -> pd.DataFrame:
     """Run (or finish) an evaluation and return its per-episode records, sorted by episode.
 
@@ -481,7 +475,7 @@ def run_evaluation(config: EvalConfig, progress=None, command: str | None = None
             earlier.append(old["provenance"])
         if earlier:
             manifest["earlier_provenance"] = earlier
-        _atomic_write(manifest_path, json.dumps(manifest, indent=2) + "\n")
+        atomic_write_text(manifest_path, json.dumps(manifest, indent=2) + "\n")
     successes = sum(r["success"] for r in records if r["episode"] < config.episodes)
     finished = sum(1 for r in records if r["episode"] < config.episodes)
     t0 = time.time()
@@ -490,7 +484,7 @@ def run_evaluation(config: EvalConfig, progress=None, command: str | None = None
 
     if todo:
         # Rewrite the log without any torn last line before appending to it.
-        _atomic_write(log_path, "".join(json.dumps(r) + "\n" for r in records))
+        atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in records))
         with open(log_path, "a") as log:
             def keep(record: dict) -> None:
                 nonlocal finished, successes
@@ -519,7 +513,7 @@ def run_evaluation(config: EvalConfig, progress=None, command: str | None = None
         write_episodes(frame, out_dir / "episodes.parquet", {
             key: manifest[key] for key in ("policy", "policy_name", "policy_sha256", "condition", "perturbations",
                                            "seed", "env_id", "version", "provenance", "design") if key in manifest})
-        _atomic_write(summary_path, json.dumps(summary, indent=2) + "\n")
+        atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
     frame.attrs["summary"] = summary
     frame.attrs["dir"] = str(out_dir)
     frame.attrs["from_store"] = from_store  # answered from a larger stored evaluation, nothing written

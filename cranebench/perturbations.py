@@ -30,6 +30,7 @@ from cranebench.model import (
     subtree_bodies,
 )
 from cranebench.observation import COLUMN_NAMES, OBS_LOG_POS, OBS_LOG_QUAT
+from cranebench.settings import coerce, split_pair, type_name
 
 # Presets live in the top-level perturbations/ folder; one in the working directory comes first,
 # so users can add their own next to their results.
@@ -587,24 +588,9 @@ def _build(kind: str, params: dict[str, Any], where: str) -> Perturbation:
     for key, value in params.items():
         default = fields[key].default
         try:
-            if isinstance(default, bool):
-                if isinstance(value, str):
-                    if value.lower() not in ("true", "false"):
-                        raise ValueError
-                    value = value.lower() == "true"
-                typed[key] = bool(value)
-            elif isinstance(default, int):
-                number = float(value)
-                if number != int(number):
-                    raise ValueError
-                typed[key] = int(number)
-            elif isinstance(default, float):
-                typed[key] = float(value)
-            else:
-                typed[key] = str(value)
+            typed[key] = coerce(value, default)
         except ValueError:
-            what = {bool: "true or false", int: "whole number", float: "number"}.get(type(default), "string")
-            raise PerturbationError(f"{where}: {kind} parameter {key} must be a {what}, got {value!r}") from None
+            raise PerturbationError(f"{where}: {kind} parameter {key} must be a {type_name(default)}, got {value!r}") from None
     p = cls(**typed)
     p.validate()
     return p
@@ -698,10 +684,13 @@ def parse_spec(spec: str, directory: Path | None = None) -> tuple[Perturbation, 
     params: dict[str, str] = {}
     if args:
         for part in args.split(","):
-            key, eq, value = part.partition("=")
-            if not eq or not key:
+            try:
+                key, value = split_pair(part)
+            except ValueError:
+                key = ""
+            if not key:
                 raise PerturbationError(f"{spec!r}: parameters must look like key=value, got {part!r}")
-            params[key.strip()] = value.strip()
+            params[key] = value
     path = _preset_path(name, directory)
     if path is not None:
         preset = load_preset(path)

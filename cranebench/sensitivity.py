@@ -45,6 +45,7 @@ import pandas as pd
 
 from cranebench.perturbations import KINDS, Perturbation, PerturbationError, parse_spec
 from cranebench.seeding import BOOTSTRAP, derive_seed
+from cranebench.store import atomic_write_text
 
 METHODS = ("sobol", "morris")
 OUTPUTS = (("success", "success"), ("cycle_time_s", "cycle time (s), successful episodes"),
@@ -360,9 +361,7 @@ def bootstrap_seed(seed: int) -> int:
 
 def write_analysis(analysis: dict, folder: Path) -> Path:
     path = Path(folder) / "sensitivity.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(analysis, indent=2) + "\n")
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(analysis, indent=2) + "\n")
     return path
 
 

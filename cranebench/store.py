@@ -6,6 +6,10 @@ versions of the packages that shape the numbers, and the platform. A resume whos
 MuJoCo differ from the stored ones is refused (`provenance_mismatch`), so records of two envs
 never mix in one folder.
 
+Every file of the store and of a policy folder is written atomically (`atomic_path`,
+`atomic_write_text`): a reader, or a run killed mid-write, sees the old file or the new one, never
+a part.
+
 Each `episodes.parquet` carries policy, condition, base seed and env id as columns and the
 manifest's identity as schema metadata (key `cranebench`), so stores concatenate.
 """
@@ -18,6 +22,8 @@ import json
 import os
 import platform
 import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -113,6 +119,26 @@ def provenance_mismatch(stored: dict | None, current: dict) -> str | None:
     return None
 
 
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside `path` (`<name>.tmp`) for the block to write; moved onto `path` when
+    the block ends, removed if it raises."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        yield tmp
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write `text` to `path` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
 def with_store_columns(frame: pd.DataFrame, policy: str, condition: str, seed: int, env_id: str) -> pd.DataFrame:
     """`frame` with the columns that tell its rows apart once stores are concatenated."""
     frame = frame.copy()
@@ -129,9 +155,8 @@ def write_episodes(frame: pd.DataFrame, path: Path, metadata: dict) -> None:
     table = pa.Table.from_pandas(frame, preserve_index=False)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                            PARQUET_KEY: json.dumps(metadata, default=str).encode()})
-    tmp = Path(path).with_suffix(".parquet.tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 def read_metadata(path: Path) -> dict:

@@ -30,6 +30,8 @@ from cranebench.artifacts import (
 from cranebench.controllers import PROFILES
 from cranebench.episodes import ModelActor, run_episode
 from cranebench.seeding import checkpoint_seed
+from cranebench.settings import coerce, split_pair
+from cranebench.store import atomic_path, atomic_write_text
 
 __all__ = ["TrainConfig", "train", "train_or_resume", "train_seeds", "make_vec_env", "BEST_DIR", "MODEL_FILE",
            "NORM_FILE", "CONFIG_FILE", "LOG_FILE", "EVAL_FILE", "META_FILE", "STATE_FILE", "DEMO_FILE", "POLICIES_DIR"]
@@ -262,20 +264,15 @@ def evaluate_deterministic(model, venv, env, episodes: int) -> dict:
 
 def save_checkpoint(model, run_dir: Path, state: dict) -> None:
     """Write model, normalization statistics and counters; each file atomically."""
-    tmp = run_dir / (MODEL_FILE + ".tmp.zip")
-    model.save(tmp)
-    os.replace(tmp, run_dir / MODEL_FILE)
-    venv = model.get_env()
-    tmp = run_dir / (NORM_FILE + ".tmp")
-    venv.save(tmp)
-    os.replace(tmp, run_dir / NORM_FILE)
+    with atomic_path(run_dir / MODEL_FILE) as tmp:
+        model.save(tmp)
+    with atomic_path(run_dir / NORM_FILE) as tmp:
+        model.get_env().save(tmp)
     _write_json(run_dir / STATE_FILE, state)
 
 
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=float) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2, default=float) + "\n")
 
 
 def linear_schedule(initial: float):
@@ -296,29 +293,22 @@ def config_with_overrides(base: TrainConfig, path: Path | None = None, sets: lis
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{path}: malformed TOML: {exc}") from None
     for item in sets:
-        key, eq, value = item.partition("=")
-        if not eq:
-            raise ValueError(f"--set takes key=value, got {item!r}")
-        updates[key.strip()] = value.strip()
+        try:
+            key, value = split_pair(item)
+        except ValueError:
+            raise ValueError(f"--set takes key=value, got {item!r}") from None
+        updates[key] = value
     typed = {}
     for key, value in updates.items():
         if key not in fields:
             raise ValueError(f"unknown training setting {key!r}; valid: {', '.join(fields)}")
         default = getattr(base, key)
         try:
-            if isinstance(default, bool):
-                typed[key] = value if isinstance(value, bool) else {"true": True, "false": False}[str(value).lower()]
-            elif key == "perturb":
+            if key == "perturb":  # specs hold commas: one spec a string, or a list of them
                 typed[key] = tuple(str(v) for v in (value if isinstance(value, list) else [value]))
-            elif isinstance(default, tuple):
-                typed[key] = tuple(int(v) for v in (value if isinstance(value, list) else str(value).split(",")))
-            elif isinstance(default, int):
-                typed[key] = int(value)
-            elif isinstance(default, float):
-                typed[key] = float(value)
             else:
-                typed[key] = str(value)
-        except (KeyError, ValueError):
+                typed[key] = coerce(value, default)
+        except ValueError:
             raise ValueError(f"training setting {key} must be a {type(default).__name__}, got {value!r}") from None
     return dataclasses.replace(base, **typed)
 

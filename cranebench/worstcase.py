@@ -50,6 +50,7 @@ from cranebench.sensitivity import (
     parse_params,
 )
 from cranebench.stats import wilson_interval
+from cranebench.store import atomic_write_text
 
 SEARCH_METHODS = ("auto", "cma", "grid")
 SIGMA0 = 0.3  # CMA-ES initial step, in units of each parameter's range
@@ -254,10 +255,7 @@ def worst_case(config, budget: int, run=None, on_generation=None) -> tuple[pd.Da
     result["condition"] = out.parent.name
     result["policy"] = out.parent.parent.name
     if not frame.attrs.get("from_store"):
-        path = out / "worst_case.json"
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        tmp.replace(path)
+        atomic_write_text(out / "worst_case.json", json.dumps(result, indent=2) + "\n")
     table.attrs["dir"] = str(out)
     table.attrs["from_store"] = bool(frame.attrs.get("from_store"))
     return table, result
