@@ -809,10 +809,25 @@ def fig_grasp_posture(evals, path: Path) -> bool:
     return _finish(fig, path)
 
 
-def fig_sweeps(evals, path: Path) -> bool:
-    """Success against the swept parameter, for conditions of one kind differing in one parameter."""
-    plt = _plt()
-    curves: dict[tuple[str, str, str], list[tuple[float, float, float, float]]] = {}
+# Units of perturbation parameters, by name (the registry's convention: a unit suffix).
+PARAM_UNITS = {"grade": "rise over run", "decisions": "40 ms decisions", "probability": "probability", "scale": "factor",
+               "friction": "coefficient", "ground_friction": "coefficient", "std": "fraction of the limit"}
+UNIT_SUFFIXES = {"_m": "m", "_deg": "deg", "_s": "s", "_kg": "kg", "_scale": "factor", "_N_m": "N/m",
+                 "_N_s_m": "N s/m"}
+
+
+def param_label(kind: str, key: str) -> str:
+    """An axis label for parameter `key` of perturbation `kind`: its name and unit."""
+    unit = PARAM_UNITS.get(key) or next((u for suffix, u in sorted(UNIT_SUFFIXES.items(), key=lambda x: -len(x[0]))
+                                          if key.endswith(suffix)), "")
+    return f"{kind} {key}" + (f" ({unit})" if unit else "")
+
+
+def sweep_curves(evals) -> dict[tuple[str, str], dict[str, list[tuple[float, int, int]]]]:
+    """Robustness curves in the store: {(kind, param): {policy: [(value, successes, episodes), ...]}}
+    for every single-perturbation condition family of one policy with three or more values of one
+    parameter (the others equal)."""
+    families: dict[tuple, list[tuple[float, int, int]]] = {}
     for e in evals:
         perts = e.manifest.get("perturbations", [])
         if len(perts) != 1 or "design" in e.manifest:
@@ -821,21 +836,46 @@ def fig_sweeps(evals, path: Path) -> bool:
         for key, value in p.items():
             if key == "kind" or not isinstance(value, (int, float)) or isinstance(value, bool):
                 continue
-            n, k = len(e.records), int(e.records["success"].sum())
-            lo, hi = wilson_interval(k, n)
-            others = tuple(sorted((kk, vv) for kk, vv in p.items() if kk not in (key,)))
-            curves.setdefault((e.policy, p["kind"], key, others), []).append((float(value), k / n, lo, hi))
-    curves = {k: sorted(v) for k, v in curves.items() if len({x[0] for x in v}) >= 3}
+            others = tuple(sorted((kk, vv) for kk, vv in p.items() if kk != key))
+            families.setdefault((e.policy, p["kind"], key, others), []).append(
+                (float(value), int(e.records["success"].sum()), len(e.records)))
+    curves: dict[tuple[str, str], dict[str, list[tuple[float, int, int]]]] = {}
+    for (policy, kind, key, _), pts in sorted(families.items()):
+        if len({x[0] for x in pts}) >= 3:
+            curves.setdefault((kind, key), {})[policy] = sorted(pts)
+    return curves
+
+
+def fig_sweeps(evals, path: Path) -> bool:
+    """Success against each swept parameter, one panel per parameter (its name and unit on the
+    axis), one curve per policy; a point with another episode count than most of its panel's
+    (e.g. the paper preset's 1,000 episodes inside a 100-episode sweep) is drawn hollow and
+    labelled with its count."""
+    curves = sweep_curves(evals)
     if not curves:
         return False
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
-    for (policy, kind, key, _), pts in curves.items():
-        x, y, lo, hi = map(np.array, zip(*pts))
-        ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3, label=f"{policy}: {kind} {key}")
-    ax.set_xlabel("swept parameter value")
-    ax.set_ylabel("success rate (95% CI)")
-    ax.set_ylim(0, 1.05)
-    ax.legend(fontsize=8)
+    plt = _plt()
+    colors = _policy_colors(evals)
+    fig, axes = plt.subplots(1, len(curves), figsize=(4.2 * len(curves), 3.6), squeeze=False)
+    for ax, ((kind, key), by_policy) in zip(axes[0], curves.items()):
+        counts = [n for pts in by_policy.values() for _, _, n in pts]
+        usual = max(set(counts), key=counts.count)
+        for policy, pts in by_policy.items():
+            x = np.array([v for v, _, _ in pts])
+            y = np.array([k / n for _, k, n in pts])
+            lo, hi = np.array([wilson_interval(k, n) for _, k, n in pts]).T
+            color = colors.get(policy)
+            ax.errorbar(x, y, yerr=[y - lo, hi - y], color=color, capsize=3, label=policy, marker="none")
+            usual_pt = np.array([n == usual for _, _, n in pts])
+            ax.plot(x[usual_pt], y[usual_pt], "o", color=color)
+            ax.plot(x[~usual_pt], y[~usual_pt], "o", mfc="white", color=color)
+            for (v, k, n), yy in zip(pts, y):
+                if n != usual:
+                    ax.annotate(f"n={n}", (v, yy), textcoords="offset points", xytext=(3, -10), fontsize=6, color=color)
+        ax.set_xlabel(param_label(kind, key))
+        ax.set_ylabel(f"success rate (95% CI; n={usual} unless marked)", fontsize=8)
+        ax.set_ylim(0, 1.05)
+        ax.legend(fontsize=7)
     return _finish(fig, path)
 
 
@@ -1174,8 +1214,10 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
     md += ["## 8. Robustness curves", ""]
     if fig_sweeps(evals, figs / "sweeps.png"):
         figure(8, "sweeps.png", "Success against swept parameters",
-               "Success rate (95% Wilson interval) against each swept parameter, one curve per policy and "
-               "parameter, over the conditions that differ in that parameter alone.")
+               "Success rate (95% Wilson interval) against each swept parameter (one panel each, the "
+               "parameter's name and unit on its axis), one curve per policy, over the conditions that differ "
+               "in that parameter alone. Hollow points, labelled n=..., have another episode count than the "
+               "rest of their panel (a paper preset's cell inside a shorter sweep).")
     else:
         md += ["No sweeps in the store (`cranebench eval POLICY --sweep slope:grade=0,0.05,...,0.3`).", ""]
     md += ["## 9. Global sensitivity", ""]

@@ -454,3 +454,20 @@ def test_seed_policies_are_compared_with_their_recipes_paper_counterpart():
     assert paper_counterpart("scripted") == "scripted"
     assert _paper_retention("E-seed3", "dynamic-vehicle") == "D: 42%"
     assert _paper_retention("scripted", "dynamic-vehicle") == "-"
+
+
+def test_sweep_curves_gather_one_parameter_and_keep_episode_counts(store):
+    from cranebench.report import load_store, param_label, sweep_curves
+
+    frames, out, _ = store
+    curves = sweep_curves(load_store(out.parent))
+    # The slope preset (50 episodes at grade 0.176) joins the 20-episode sweep over grade; the
+    # heading, equal in all, does not make a curve.
+    assert list(curves) == [("slope", "grade")]
+    pts = curves[("slope", "grade")]["A"]
+    assert [(v, n) for v, _, n in pts] == [(0.0, 20), (0.1, 20), (0.176, 50), (0.2, 20)]
+    assert [k for _, k, _ in pts] == [20, 16, 25, 12]
+    assert param_label("slope", "grade") == "slope grade (rise over run)"
+    assert param_label("position-noise", "radius_m") == "position-noise radius_m (m)"
+    assert param_label("dynamic-vehicle", "soil_damping_N_s_m") == "dynamic-vehicle soil_damping_N_s_m (N s/m)"
+    assert param_label("mass", "scale") == "mass scale (factor)"
