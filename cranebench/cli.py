@@ -410,6 +410,7 @@ def list_perturbations() -> None:
 
 PAPER_PRESETS = ("nominal", "dynamic-vehicle", "slope", "position-noise-1r", "position-noise-2r",
                  "orientation-noise", "mass")
+SUITE_SWEEPS = ("slope-sweep", "position-noise-sweep")  # the report's robustness curves
 
 
 @app.command()
@@ -491,6 +492,7 @@ def curves(
 @app.command()
 def suite(
     episodes: Annotated[int, typer.Option(help="Episodes per policy and condition (1000 is paper grade).")] = 100,
+    sweep_episodes: Annotated[int, typer.Option(help="Episodes per point of the slope and position-noise sweeps (0: no sweeps).")] = 50,
     seed: Annotated[int, typer.Option(help="Base seed, shared by every condition (paired episodes).")] = 0,
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
     results: Annotated[Path, typer.Option(help="Results store.")] = Path("results"),
@@ -499,26 +501,32 @@ def suite(
     backend: Annotated[str, typer.Option(help="'local' or 'ray'.")] = "local",
     address: Annotated[Optional[str], typer.Option(help="Ray cluster address.")] = None,
 ) -> None:
-    """The whole benchmark: every shipped policy and the scripted baseline under every paper preset, then the report."""
+    """The whole benchmark: every shipped policy and the scripted baseline under every paper preset and along
+    the slope and position-noise sweeps, then the report."""
     choose_offscreen_backend()  # before anything imports MuJoCo
     from cranebench.evaluation import EvalConfig, EvaluationError
-    from cranebench.perturbations import PerturbationError
+    from cranebench.perturbations import PerturbationError, parse_sweep
     from cranebench.policies import PolicyError
     from cranebench.report import ReportError, build_report
 
     if episodes <= 0:
         _fail(f"--episodes must be a positive integer, got {episodes}")
+    if sweep_episodes < 0:
+        _fail(f"--sweep-episodes must be 0 (no sweeps) or a positive integer, got {sweep_episodes}")
     _check_seed(seed)
     _check_folder("--results", results)
     _check_folder("--out", out)
     shipped = sorted(p.name for p in policies_dir.glob("*") if (p / "model.zip").exists()) if policies_dir.is_dir() else []
     policies = [str(policies_dir / name) for name in shipped] + ["scripted"]
     try:
+        cells = [(() if preset == "nominal" else (preset,), episodes) for preset in PAPER_PRESETS]
+        for sweep in SUITE_SWEEPS if sweep_episodes else ():
+            name, param, values = parse_sweep(sweep)
+            cells += [((f"{name}:{param}={v}",), sweep_episodes) for v in values]
         for policy in policies:
-            for preset in PAPER_PRESETS:
-                config = EvalConfig(policy=policy, perturb=() if preset == "nominal" else (preset,), episodes=episodes,
-                                    seed=seed, workers=workers, results_dir=str(results), backend=backend,
-                                    address=address)
+            for perturb, n in cells:
+                config = EvalConfig(policy=policy, perturb=perturb, episodes=n, seed=seed, workers=workers,
+                                    results_dir=str(results), backend=backend, address=address)
                 frame = _run_eval(config)
                 _print_summary(config, frame)
         written = build_report(results, out, policies_dir=policies_dir)

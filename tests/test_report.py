@@ -153,17 +153,22 @@ def test_missing_or_empty_store_gets_one_line(tmp_path):
     assert "Traceback" not in result.output
 
 
-def test_suite_evaluates_every_preset_and_reports(tmp_path):
+def test_suite_evaluates_every_preset_and_sweep_and_reports(tmp_path):
     from cranebench.cli import PAPER_PRESETS
 
-    result = CliRunner().invoke(app, ["suite", "--episodes", "2", "--workers", "1", "--results", str(tmp_path / "r"),
-                                      "--out", str(tmp_path / "rep"), "--policies-dir", str(tmp_path / "none")])
+    result = CliRunner().invoke(app, ["suite", "--episodes", "2", "--sweep-episodes", "1", "--workers", "1",
+                                      "--results", str(tmp_path / "r"), "--out", str(tmp_path / "rep"),
+                                      "--policies-dir", str(tmp_path / "none")])
     assert result.exit_code == 0, result.output
     runs = sorted((tmp_path / "r" / "scripted").glob("*/seed0/episodes.parquet"))
-    assert len(runs) == len(PAPER_PRESETS)
+    # 7 presets, 8 slope grades and 5 noise radii, of which grade 0.176 and radii 0.08 and 0.16 are
+    # the slope and position-noise presets' own cells (kept with their 2 episodes).
+    assert len(runs) == len(PAPER_PRESETS) + 8 + 5 - 3
     md = (tmp_path / "rep" / "report.md").read_text()
     for preset in PAPER_PRESETS[1:]:
         assert f"| scripted | {preset} | 2 |" in md
+    assert "| scripted | slope:grade=0.3 | 1 |" in md
+    assert (tmp_path / "rep" / "figures" / "sweeps.png").exists()
     assert (tmp_path / "rep" / "report.pdf").stat().st_size > 10_000
 
 
