@@ -522,14 +522,10 @@ class CraneGraspEnv(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         if self._renderer is None:
+            from cranebench.scene import camera, scene_option
+
             self._renderer = mujoco.Renderer(self.model, self._height, self._width)
-            self._camera = mujoco.MjvCamera()
-            self._camera.lookat[:] = (-0.5, -2.0, 1.6)
-            self._camera.distance = 13.0
-            self._camera.azimuth = 120.0
-            self._camera.elevation = -20.0
-            self._scene_option = mujoco.MjvOption()
-            self._scene_option.geomgroup[:4] = 1  # collision geometry is the visible body here
+            self._camera, self._scene_option = camera(), scene_option()
         self._renderer.update_scene(self.data, self._camera, self._scene_option)
         return self._renderer.render()
 

@@ -8,7 +8,8 @@ Layout of one evaluation in the results store (`results/` by default):
         episodes.jsonl      one record per finished episode, appended and flushed as it finishes
         episodes.parquet    the same records as a table, written when the evaluation completes, with
                             policy, condition, base_seed and env_id columns (see `cranebench.store`)
-        trajectories/       boom-tip traces of the first `trajectories` episodes (Parquet, one each)
+        trajectories/       boom-tip traces of the first `trajectories` episodes (Parquet, one each),
+                            and the scene's state at the grasp sequence's times (frames_<episode>.json)
         summary.json        success rate, mean cycle time and energy over successful cycles, each with
                             its interval; retention and the exact McNemar p against the nominal run;
                             `intervals` names each interval's method, resample count and seed
@@ -47,7 +48,7 @@ import pandas as pd
 
 from cranebench import ENV_ID, __version__
 from cranebench.model import ACTUATORS
-from cranebench.perturbations import Perturbation, parse_spec
+from cranebench.perturbations import parse_spec
 from cranebench.policies import BatchActor, PolicyRef, resolve
 from cranebench.seeding import episode_seed
 from cranebench.stats import (
@@ -61,12 +62,15 @@ from cranebench.stats import (
     wilson_interval,
 )
 from cranebench.store import (
-    atomic_path,
+    SEQUENCE_TIMES_S,
+    EpisodeTrace,
     atomic_write_text,
+    condition_key,
     provenance,
     provenance_mismatch,
     with_store_columns,
     write_episodes,
+    write_trace,
 )
 
 RESULTS_DIR = Path("results")
@@ -129,16 +133,6 @@ def require_ray() -> None:
         raise EvaluationError(f"--backend ray needs Ray, which is not installed: {RAY_INSTALL}") from None
 
 
-def condition_key(perturbations: tuple[Perturbation, ...]) -> str:
-    if not perturbations:
-        return "nominal"
-    parts = []
-    for p in perturbations:
-        args = "_".join(f"{k}={v}" for k, v in p.params().items())
-        parts.append(f"{p.kind}_{args}" if args else p.kind)
-    return "+".join(parts)
-
-
 def condition_name(config: EvalConfig, perturbations) -> str:
     """The store's name of the condition: the perturbations' key, and the design's after it."""
     if config.design is None:
@@ -193,10 +187,14 @@ TRACE_COLUMNS = ["t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s"]
 def simulate(config: EvalConfig, ref: PolicyRef, episodes: list[int], emit, alive=lambda: True) -> None:
     """Run `episodes` with `config.batch` envs in lockstep, one batched policy call per step.
 
-    Calls `emit(record, trace)` as each episode finishes; `trace` is the boom-tip DataFrame for
-    episodes below `config.trajectories`, else None. Stops early when `alive()` turns false.
+    Calls `emit(record, trace)` as each episode finishes; `trace` is the episode's
+    `cranebench.store.EpisodeTrace` (boom tip at every step, scene states at the sequence times)
+    for episodes below `config.trajectories`, else None. Stops early when `alive()` turns false.
     """
-    from cranebench.env import CraneGraspEnv
+    from cranebench.env import ACTION_REPEAT, TIME_STEP_S, CraneGraspEnv
+    from cranebench.scene import state as scene_state
+
+    period_s = TIME_STEP_S * ACTION_REPEAT
 
     perturbations = tuple(p for spec in config.perturb for p in parse_spec(spec))
     design = config.design
@@ -224,8 +222,16 @@ def simulate(config: EvalConfig, ref: PolicyRef, episodes: list[int], emit, aliv
         d = envs[slot].data
         quat = d.body("log").xquat
         yaw = float(2 * math.atan2(quat[3], quat[0]))
-        slots[slot] = {"episode": ep, "seed": seed, "obs": obs, "trace": [],
-                       "pose": (float(d.body("log").xpos[0]), float(d.body("log").xpos[1]), yaw)}
+        keep_trace = ep < config.trajectories
+        slots[slot] = {"episode": ep, "seed": seed, "obs": obs, "trace": [], "keep_trace": keep_trace,
+                       "pose": (float(d.body("log").xpos[0]), float(d.body("log").xpos[1]), yaw),
+                       # the scene at the first decision at or after each sequence time (the report's Fig. 6)
+                       "want": list(SEQUENCE_TIMES_S) if keep_trace else [], "t": 0.0, "frames": []}
+        snapshot(slots[slot], envs[slot])
+
+    def snapshot(state: dict, env) -> None:
+        while state["want"] and state["t"] >= state["want"][0] - 1e-9:
+            state["frames"].append((state["want"].pop(0), scene_state(env.data)))
 
     for s in range(n):
         start(s)
@@ -238,22 +244,27 @@ def simulate(config: EvalConfig, ref: PolicyRef, episodes: list[int], emit, aliv
             state = slots[s]
             o, _, term, trunc, info = envs[s].step(a)
             state["obs"] = o
-            keep_trace = state["episode"] < config.trajectories
+            keep_trace = state["keep_trace"]
             if keep_trace:
                 state["trace"].append(info["trace"])
+                state["t"] += period_s
+                if not (term or trunc):
+                    snapshot(state, envs[s])
+                elif state["want"]:  # ended before the last time: its last state, at its own time
+                    state["frames"].append((state["t"], scene_state(envs[s].data)))
             if term or trunc:
-                trace = pd.DataFrame(np.concatenate(state["trace"]), columns=TRACE_COLUMNS) if keep_trace else None
+                trace = None
+                if keep_trace:
+                    trace = EpisodeTrace(
+                        pd.DataFrame(np.concatenate(state["trace"]), columns=TRACE_COLUMNS),
+                        {"times_s": [t for t, _ in state["frames"]], "states": [f for _, f in state["frames"]],
+                         "log_length_m": float(envs[s].physics.log_length_m)})
                 record = _record(info, envs[s], state["episode"], state["seed"], state["pose"])
                 if design is not None:
                     record.update(design.values(state["episode"]))
                 emit(record, trace)
                 del slots[s]
                 start(s)
-
-
-def _write_trace(traj_dir: Path, episode: int, trace: pd.DataFrame) -> None:
-    with atomic_path(Path(traj_dir) / f"episode_{episode:06d}.parquet") as tmp:
-        trace.to_parquet(tmp, index=False)
 
 
 def _worker(config: EvalConfig, ref: PolicyRef, episodes: list[int], out: mp.Queue, traj_dir: str,
@@ -267,7 +278,7 @@ def _worker(config: EvalConfig, ref: PolicyRef, episodes: list[int], out: mp.Que
 
     def emit(record, trace):
         if trace is not None:
-            _write_trace(Path(traj_dir), record["episode"], trace)
+            write_trace(Path(traj_dir), record["episode"], trace)
         out.put(("record", record))
 
     try:
@@ -391,7 +402,7 @@ def _run_ray(config: EvalConfig, ref: PolicyRef, todo: list[int], traj_dir: Path
                                       "episodes are kept, rerun the same command to continue") from None
             for record, trace in results:
                 if trace is not None:
-                    _write_trace(traj_dir, record["episode"], trace)
+                    write_trace(traj_dir, record["episode"], trace)
                 keep(record)
     finally:
         for ref_ in pending:

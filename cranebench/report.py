@@ -32,6 +32,7 @@ from cranebench.stats import (
     retention_score_interval,
     wilson_interval,
 )
+from cranebench.store import SEQUENCE_TIMES_S, condition_key, read_frames  # the grasp sequence's times (paper Fig. 6)
 
 # The paper's numbers (Andersson et al. 2021, Table I and sec. IV-B), shown beside ours.
 PAPER_PERFORMANCE = {"A": (0.97, 3.6, 1.0, "35e6"), "B": (0.81, 4.6, 0.39, "80e6"),
@@ -49,7 +50,6 @@ PAPER_RETENTION = {
 # The paper's policy each of ours is compared with: a policy `<recipe>-seed<k>` is its recipe's;
 # the energy recipe E (`cranebench train --energy`) with the paper's D, its best energy policy.
 PAPER_COUNTERPART = {"E": "D"}
-SEQUENCE_TIMES_S = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0)  # paper Fig. 6
 # The paper's order of conditions (sec. IV-B); anything else follows, sorted by name and value.
 PAPER_ORDER = ("nominal", "dynamic-vehicle", "slope", "position-noise-1r", "position-noise-2r",
                "orientation-noise", "mass")
@@ -81,8 +81,6 @@ class Evaluation:
 
 
 def _preset_labels() -> dict[str, str]:
-    from cranebench.evaluation import condition_key
-
     try:
         found = presets()
     except PerturbationError:  # a malformed user preset: name conditions by their specs instead
@@ -101,7 +99,6 @@ def _spec_value(v) -> str:
 def _perturbation_label(p: dict, preset_names: dict[str, str]) -> str | None:
     """The shortest spec that names the perturbation `p` (a manifest entry) and parses back to it:
     the preset's name, the kind with the parameters that differ from its defaults, or all of them."""
-    from cranebench.evaluation import condition_key
     from cranebench.perturbations import KINDS, parse_spec
 
     kind, params = p.get("kind"), {k: v for k, v in p.items() if k != "kind"}
@@ -984,39 +981,16 @@ def fig_sensitivity_scatter(e: Evaluation, analysis: dict, path: Path) -> bool:
     return _finish(fig, path)
 
 
-class _Snapshots:
-    """An actor that renders the env before the first decision at or after each of `times`."""
-
-    def __init__(self, actor, env, times, period_s: float):
-        self.actor, self.env, self.want, self.period_s = actor, env, list(times), period_s
-        self.frames: list = []
-        self.t = 0.0
-
-    def reset(self, seed: int) -> None:
-        self.actor.reset(seed)
-
-    def act(self, obs):
-        while self.want and self.t >= self.want[0] - 1e-9:
-            self.frames.append((self.want.pop(0), self.env.render()))
-        self.t += self.period_s
-        return self.actor.act(obs)
-
-
-def fig_sequence(policy: str, seed: int, path: Path, times=SEQUENCE_TIMES_S) -> bool:
-    """Frames of one cycle of `policy` at `times`, rendered offscreen."""
-    from cranebench.env import ACTION_REPEAT, TIME_STEP_S, CraneGraspEnv
-    from cranebench.episodes import SlotActor, run_episode
-    from cranebench.policies import BatchActor, resolve
+def fig_sequence(frames: dict, path: Path) -> bool:
+    """The grasp sequence an evaluation stored (`cranebench.store.read_frames`: the scene's state at
+    the sequence times), drawn with the model alone: no env, no policy."""
+    from cranebench.scene import render_states
 
     plt = _plt()
-    ref = resolve(policy)
-    env = CraneGraspEnv(render_mode="rgb_array", width=480, height=360, n_stack=ref.n_stack)
-    actor = _Snapshots(SlotActor(BatchActor(ref)), env, times, TIME_STEP_S * ACTION_REPEAT)
-    run_episode(env, actor, seed)
-    frames = actor.frames
-    if actor.want:  # the episode ended before the last time: its last state
-        frames.append((actor.t, env.render()))
-    env.close()
+    images = render_states(frames["states"], frames["log_length_m"], 480, 360)
+    if not images:
+        return False
+    frames = list(zip(frames["times_s"], images))
     fig, axes = plt.subplots(1, len(frames), figsize=(2.4 * len(frames), 2.2))
     for ax, (ts, img) in zip(np.atleast_1d(axes), frames):
         ax.imshow(img[40:-20, 60:-60])
@@ -1161,22 +1135,22 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
 
     md += ["## 6. A grasp sequence (paper Fig. 6)", ""]
     seq_policy = reference if reference in policies else policies[0]
-    from cranebench.policies import PolicyError, resolve
-
+    nominal = next((e for e in nominal_cells if e.policy == seq_policy), None)
     if not render:
         md += ["Not rendered in this report.", ""]
-    else:
-        try:
-            resolve(seq_policy)
-        except PolicyError:
-            md += [f"Policy {seq_policy} is not available here to render.", ""]
-            render = False
-    if render:
-        nominal = next((e for e in nominal_cells if e.policy == seq_policy), None)
-        if nominal is not None:
-            ok = nominal.records[nominal.records["success"]]
-            row = ok.iloc[0] if len(ok) else nominal.records.iloc[0]
-            if fig_sequence(seq_policy, int(row["seed"]), figs / "sequence.png"):
+    elif nominal is not None:
+        # Drawn from the scene states the evaluation stored for its traced episodes: the first
+        # successful one, else the first.
+        stored = read_frames(nominal.path)
+        traced = nominal.records[nominal.records["episode"].isin(list(stored))].sort_values("episode")
+        if traced.empty:
+            md += [f"The nominal evaluation of {seq_policy} holds no scene states to draw: evaluations store them for "
+                   "the episodes they trace (`--trajectories`), and this one traced none or predates them. Evaluate it "
+                   "into a fresh results folder to draw this figure.", ""]
+        else:
+            ok = traced[traced["success"]]
+            row = ok.iloc[0] if len(ok) else traced.iloc[0]
+            if fig_sequence(stored[int(row["episode"])], figs / "sequence.png"):
                 figure(6, "sequence.png", f"Grasp sequence of {seq_policy}, episode {int(row['episode'])}",
                        f"Grasp sequence of {seq_policy}, nominal task, episode {int(row['episode'])} (seed "
                        f"{int(row['seed'])}), frames at {', '.join(f'{t:g}' for t in SEQUENCE_TIMES_S)} s.")

@@ -24,6 +24,7 @@ import platform
 import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -40,6 +41,9 @@ VERSIONED = ("mujoco", "gymnasium", "stable_baselines3", "torch", "numpy")
 MUST_MATCH = (("env_source_sha256", "env source hash"), ("model_sha256", "model hash"),
               ("mujoco", "mujoco version"))
 PARQUET_KEY = b"cranebench"
+# The grasp sequence (paper Fig. 6): an evaluation stores the scene's state of each traced episode
+# at the first decision at or after each of these times, and the report draws them.
+SEQUENCE_TIMES_S = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0)
 STORE_COLUMNS = ("policy", "condition", "base_seed", "env_id")
 
 
@@ -138,6 +142,53 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     """Write `text` to `path` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+@dataclass
+class EpisodeTrace:
+    """What an evaluation keeps of a traced episode besides its record: the boom tip at every time
+    step (`tip`, one row per step), and the scene's state at the sequence times (`frames`:
+    `times_s`, `states` as `cranebench.scene.state` gives them, and the log's `log_length_m`)."""
+
+    tip: pd.DataFrame
+    frames: dict
+
+
+def trace_path(traj_dir: Path, episode: int) -> Path:
+    return Path(traj_dir) / f"episode_{episode:06d}.parquet"
+
+
+def frames_path(traj_dir: Path, episode: int) -> Path:
+    return Path(traj_dir) / f"frames_{episode:06d}.json"
+
+
+def write_trace(traj_dir: Path, episode: int, trace: EpisodeTrace) -> None:
+    """Write a traced episode's boom-tip trace and its sequence frames, each atomically."""
+    with atomic_path(trace_path(traj_dir, episode)) as tmp:
+        trace.tip.to_parquet(tmp, index=False)
+    atomic_write_text(frames_path(traj_dir, episode), json.dumps(trace.frames) + "\n")
+
+
+def read_frames(run_dir: Path) -> dict[int, dict]:
+    """The sequence frames an evaluation folder holds, by episode ({} for folders written before them)."""
+    out = {}
+    for path in sorted((Path(run_dir) / "trajectories").glob("frames_*.json")):
+        try:
+            out[int(path.stem.split("_")[1])] = json.loads(path.read_text())
+        except (ValueError, json.JSONDecodeError):
+            continue
+    return out
+
+
+def condition_key(perturbations: tuple) -> str:
+    """The store's folder name of a condition: `nominal`, or each perturbation's kind and parameters."""
+    if not perturbations:
+        return "nominal"
+    parts = []
+    for p in perturbations:
+        args = "_".join(f"{k}={v}" for k, v in p.params().items())
+        parts.append(f"{p.kind}_{args}" if args else p.kind)
+    return "+".join(parts)
 
 
 def with_store_columns(frame: pd.DataFrame, policy: str, condition: str, seed: int, env_id: str) -> pd.DataFrame:
