@@ -146,7 +146,7 @@ def test_report_renders_without_mujoco_gl_set(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     run = [sys.executable, "-m", "cranebench.cli"]
     store, out = tmp_path / "r", tmp_path / "rep"
-    ev = subprocess.run(run + ["eval", "A", "--episodes", "1", "--workers", "1", "--results", str(store)],
+    ev = subprocess.run(run + ["eval", "A-seed1", "--episodes", "1", "--workers", "1", "--results", str(store)],
                         env=env, capture_output=True, text=True, timeout=300)
     assert ev.returncode == 0, ev.stderr[-500:]
     rep = subprocess.run(run + ["report", "--results", str(store), "--out", str(out), "--format", "md"],

@@ -85,7 +85,7 @@ def _fake_run(root, name, steps, finished=True):
 def test_a_resume_never_writes_a_shipped_policy_and_a_finished_run_says_so(tmp_path, monkeypatch):
     from cranebench.policies import PACKAGE_POLICIES_DIR, shipped_policy
 
-    assert shipped_policy(PACKAGE_POLICIES_DIR / "A")  # tracked by git, or no git to ask: shipped either way
+    assert shipped_policy(PACKAGE_POLICIES_DIR / "A-seed1")  # tracked by git, or no git to ask: shipped either way
     assert not shipped_policy(tmp_path / "A")
     # A repository of its own whose policies/S is tracked (shipped) and policies/U is not (a user's run).
     repo = tmp_path / "repo"
