@@ -1,0 +1,61 @@
+"""Maintainers' step: ship a finished training run as a policy folder.
+
+    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies]
+
+Copies the run's best checkpoint (`best/`: the highest deterministic success over the checkpoint
+evaluation's episodes, ties broken by the shorter cycle, or by the lower energy for an energy run)
+with the run's logs and config into `policies/NAME`, and records in its `metadata.json` which
+checkpoint was chosen (`steps`, of `run_steps`) and how (`selected`). The run folder itself stays
+as it is, so `cranebench train --resume --name NAME --policies-dir checkpoints` continues it.
+No `cranebench` command writes `policies/`; this script is how a policy gets there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+LOGS = ("config.json", "demonstrations.json", "eval_log.csv", "sb3_log.csv", "train_log.csv")
+WEIGHTS = ("model.zip", "vecnormalize.pkl", "checkpoint.json")
+
+
+def ship(name: str, runs: Path, to: Path) -> dict:
+    run, dst = runs / name, to / name
+    meta = json.loads((run / "metadata.json").read_text())
+    if not meta.get("finished"):
+        raise SystemExit(f"{run} has not finished (metadata.json says finished: false); resume it first")
+    chosen = json.loads((run / "checkpoint.json").read_text())["best_eval"]
+    if dst.exists():
+        shutil.rmtree(dst)
+    dst.mkdir(parents=True)
+    for f in LOGS:
+        if (run / f).exists():
+            shutil.copy2(run / f, dst / f)
+    for f in WEIGHTS:
+        shutil.copy2(run / "best" / f, dst / f)
+    tie = "lower energy" if meta.get("energy") else "shorter cycle time"
+    meta.update({
+        "run_steps": meta["steps"], "steps": chosen["steps"],
+        "selected": (f"the run's best checkpoint (best/): highest deterministic success over the checkpoint "
+                     f"evaluation's {chosen.get('episodes', '?')} episodes, ties broken by {tie}; chosen at "
+                     f"{chosen['steps']:,} of {meta['steps']:,} steps"),
+        "selected_eval": {k: chosen[k] for k in ("success_rate", "mean_cycle_time_s", "mean_energy_J") if k in chosen},
+    })
+    (dst / "metadata.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return meta
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("name")
+    parser.add_argument("--runs", type=Path, default=Path("checkpoints"))
+    parser.add_argument("--to", type=Path, default=Path("policies"))
+    args = parser.parse_args()
+    meta = ship(args.name, args.runs, args.to)
+    print(f"{args.to / args.name}: {meta['selected']}")
+
+
+if __name__ == "__main__":
+    main()
