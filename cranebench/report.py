@@ -266,14 +266,21 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         n_lessons = meta.get("n_lessons")
         where = ("on the full task" if n_lessons is not None and lesson >= n_lessons - 1
                  else f"through the curriculum from lesson {lesson}")
-        start = (f"behaviour clone of the scripted controller, then PPO {where}"
+        profile = cfg.get("demo_profile", "reference")
+        start = (f"behaviour clone of the scripted controller ({profile} profile), then PPO {where}"
                  if cfg.get("init") == "scripted" else f"PPO from random weights {where}")
+        if cfg.get("lesson_mix"):
+            start += f", rehearsing lessons {cfg.get('lesson_mix_from', 0)}+ in {cfg['lesson_mix']:.0%} of episodes"
+        start += f", gamma {cfg.get('gamma', 0.995):g}"
         reward = (f"success reward / (1 + E / {cfg.get('energy_scale_J', 1e4) / 1e3:g} kJ)^{cfg.get('energy_exponent', 1.0):g}"
                   if cfg.get("energy") else "no energy term")
         if cfg.get("shaping_weight", 0.02) == 0:
             reward += ", no shaping"
         budget = (f"{meta['steps']:,} PPO steps in {meta['wall_time_s'] / 60:.0f} min"
                   if "steps" in meta and "wall_time_s" in meta else "no metadata")
+        if "run_steps" in meta:  # shipped from a checkpoint of a longer run (scripts/ship_policy.py)
+            budget = (f"the best checkpoint at {meta['steps']:,} of a {meta['run_steps']:,}-step run "
+                      f"({meta['wall_time_s'] / 60:.0f} min)")
         lines.append(f"{name}: {start}; {reward}; seed {cfg.get('seed')}; {budget}")
     return lines
 

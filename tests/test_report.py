@@ -195,19 +195,25 @@ def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_pat
         run.mkdir()
         (run / "config.json").write_text(json.dumps({"config": {
             "init": init, "energy": energy, "seed": 3, "start_lesson": lesson, "energy_scale_J": 3000.0,
-            "energy_exponent": 1.0, "shaping_weight": 0.0 if energy else 0.02}}))
+            "energy_exponent": 1.0, "shaping_weight": 0.0 if energy else 0.02,
+            **({"demo_profile": "fast", "lesson_mix": 0.5, "lesson_mix_from": 8, "gamma": 0.99} if init == "scripted"
+               else {})}}))
         (run / "metadata.json").write_text(json.dumps({"steps": 2_000_000, "wall_time_s": 1200.0, "n_lessons": 42,
                                                        "demo_samples": 170_000 if init == "scripted" else 0}))
     lines = training_origins(tmp_path, ["A", "B", "scripted"])
     assert lines == [
-        "A: behaviour clone of the scripted controller, then PPO on the full task; no energy term; seed 3; "
-        "2,000,000 PPO steps in 20 min",
-        "B: PPO from random weights through the curriculum from lesson 0; success reward / (1 + E / 3 kJ)^1, "
-        "no shaping; seed 3; 2,000,000 PPO steps in 20 min",
+        "A: behaviour clone of the scripted controller (fast profile), then PPO on the full task, rehearsing "
+        "lessons 8+ in 50% of episodes, gamma 0.99; no energy term; seed 3; 2,000,000 PPO steps in 20 min",
+        "B: PPO from random weights through the curriculum from lesson 0, gamma 0.995; success reward / "
+        "(1 + E / 3 kJ)^1, no shaping; seed 3; 2,000,000 PPO steps in 20 min",
     ]
     header, rows = performance_rows(load_store(out.parent), "A", tmp_path)
     steps = {r[0]: r[header.index("training steps")] for r in rows}
     assert steps == {"A": "2,000,000 + 170,000 demo", "B": "2,000,000"}
+    meta = json.loads((tmp_path / "A" / "metadata.json").read_text())
+    (tmp_path / "A" / "metadata.json").write_text(json.dumps({**meta, "steps": 600_000, "run_steps": 1_007_616}))
+    assert training_origins(tmp_path, ["A"])[0].endswith(
+        "seed 3; the best checkpoint at 600,000 of a 1,007,616-step run (20 min)")
 
 
 def test_curves_plots_run_folders_and_rejects_a_folder_without_a_log(tmp_path):
