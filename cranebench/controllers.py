@@ -58,6 +58,7 @@ class Profile:
     gain: float = 2.5  # 1/s, proportional tracking gain near the goal
     decel_margin: float = 0.5  # fraction of the rate-limited deceleration the tracking law plans with
     safe_tip_z_m: float = SAFE_TIP_Z_M  # boom-tip height of the transit until the grapple clears the bunk
+    slew_first: bool = False  # in transit, hold q2-q4 where they are until the grapple clears the bunk
     lower_when_clear: bool = False  # in transit, leave the safe height once the grapple clears the bunk
     speed_scale: tuple[float, ...] = (1.0,) * 6  # the tracking law's top speed per actuator, as a fraction of its limit
 
@@ -65,9 +66,11 @@ class Profile:
 REFERENCE = Profile()
 FAST = Profile(hover_m=0.25, settle_s=0.0, hover_tol=3.0, close_force=0.6, lower_when_clear=True)
 # Slewing's work is mostly the kinetic energy given to the crane (none is recovered when it
-# brakes), so it falls with the square of the top slewing speed.
+# brakes), so it falls with the square of the top slewing speed; and the boom's lift to the safe
+# height is work that lowering it afterwards does not return, so ECO slews at the start pose's
+# height until the grapple clears the bunk (100/100 nominal, 9.7 s, 2.4 kJ against FAST's 13 kJ).
 ECO = Profile(hover_m=0.25, settle_s=0.0, hover_tol=3.0, close_force=0.6, lower_when_clear=True,
-              speed_scale=(0.3, 1.0, 1.0, 1.0, 1.0, 1.0), safe_tip_z_m=4.5)
+              speed_scale=(0.3, 1.0, 1.0, 1.0, 1.0, 1.0), safe_tip_z_m=4.5, slew_first=True)
 PROFILES = {"reference": REFERENCE, "fast": FAST, "eco": ECO}
 
 TRANSIT, HOVER, DESCEND, CLOSE, LIFT = range(5)
@@ -165,6 +168,8 @@ class ScriptedController:
             goal = self._goal(tip, q, log_yaw, q6)
             if goal is None:  # out of reach: hold still rather than chase an impossible pose
                 return np.zeros(len(ACTUATORS), dtype=np.float32)
+            if self.stage == TRANSIT and self.profile.slew_first and not clear:
+                goal[1:4] = q[1:4]  # lifting the boom is work; lowering it later is free
             if self.stage == CLOSE:
                 goal[4] = self._close_q[4]
         err = np.abs(goal - q)[:5]

@@ -51,13 +51,17 @@ def test_unknown_profile_is_one_clear_error():
         ScriptedController(profile="quick")
 
 
-def test_eco_profile_spends_less_than_half_the_slewing_work():
-    # The energy policies' demonstrator caps slewing at 30% of q1's speed limit: slewing's work is
-    # mostly the crane's kinetic energy, which grows with the square of the speed.
+def test_eco_profile_spends_a_third_of_the_work_of_fast():
+    # The energy policies' demonstrator caps slewing at 30% of q1's speed limit (slewing's work is
+    # mostly the crane's kinetic energy, which grows with the square of the speed) and slews at the
+    # start height until the grapple clears the bunk (the boom's lift is work that lowering it
+    # afterwards does not return).
     env = CraneGraspEnv()
     fast = [_run(env, ScriptedController(env.model, "fast"), seed) for seed in range(300, 306)]
     eco = [_run(env, ScriptedController(env.model, "eco"), seed) for seed in range(300, 306)]
     assert all(i["success"] for i in eco)
     q1 = lambda infos: np.mean([i["energy_J"][0] for i in infos])  # noqa: E731
+    q2 = lambda infos: np.mean([i["energy_J"][1] for i in infos])  # noqa: E731
     assert q1(eco) < 0.5 * q1(fast)
-    assert np.mean([i["energy_q1_q4_J"] for i in eco]) < 0.8 * np.mean([i["energy_q1_q4_J"] for i in fast])
+    assert q2(eco) < 0.5 * q2(fast)
+    assert np.mean([i["energy_q1_q4_J"] for i in eco]) < 0.35 * np.mean([i["energy_q1_q4_J"] for i in fast])
