@@ -598,6 +598,74 @@ def clusters(
         console.print(caption(result), highlight=False, soft_wrap=True, markup=False)
 
 
+@app.command()
+def probe(
+    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, a path to a saved SB3 policy, or package.module:Controller.")],
+    offsets: Annotated[Optional[str], typer.Option(help="Offsets in levels of each channel's unit (1 cm on the log's position; see cranebench.probe), comma-separated \\[default: -5,-2,2,5].")] = None,
+    channels: Annotated[Optional[str], typer.Option(help="Only these channels, comma-separated (log_x, log_y, log_z, log_yaw, q1..q6, dq1..dq6, f1..f6) \\[default: all].")] = None,
+    episodes: Annotated[int, typer.Option(help="Episodes per cell (the nominal one included).")] = 50,
+    seed: Annotated[int, typer.Option(help="Base seed; episode i of every cell is seeded from (seed, i), so the cells pair with the nominal run.")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    batch: Annotated[int, typer.Option(help="Environments stepped together in each worker.")] = 8,
+    results: Annotated[Path, typer.Option(help="Results store.")] = Path("results"),
+    out: Annotated[Optional[Path], typer.Option(help="Heat map (PNG), with the result beside it as JSON \\[default: probe-NAME.png].")] = None,
+    top: Annotated[int, typer.Option(help="Channels shown in the table of the most sensitive.")] = 8,
+) -> None:
+    """Input probes: success of POLICY under a fixed offset on each observation channel in turn, as a heat map, and its most sensitive channels."""
+    from rich.table import Table
+
+    from cranebench.evaluation import EvalConfig, EvaluationError
+    from cranebench.perturbations import PerturbationError
+    from cranebench.policies import PolicyError, resolve
+    from cranebench.probe import ProbeError, parse_levels, select_channels, write
+    from cranebench.probe import probe as run_probe
+
+    _check_seed(seed)
+    if top < 1:
+        _fail(f"--top must be a positive integer, got {top}")
+    try:
+        ref = resolve(policy)
+        levels = parse_levels(offsets)
+        chans = select_channels([c.strip() for c in channels.split(",") if c.strip()] if channels else None)
+
+        def make_config(perturb):
+            # The nominal cell keeps eval's traces (the report's grasp sequence reads them); probes need none.
+            config = EvalConfig(policy=policy, perturb=perturb, episodes=episodes, seed=seed, workers=workers,
+                                batch=batch, trajectories=0 if perturb else 5, results_dir=str(results))
+            config.validate()
+            return config
+
+        def on_cell(ch, level, cell):
+            lo, hi = cell["success_ci95"]
+            err.print(f"{ch.name} {ch.offset_label(level)}: {cell['successes']}/{cell['episodes']} "
+                      f"({lo:.0%}-{hi:.0%})", highlight=False, soft_wrap=True, markup=False)
+
+        result = run_probe(policy, chans, levels, make_config, _run_eval, on_cell)
+        result["command"] = _command_line()
+        png, js = write(result, out or Path(f"probe-{ref.name}.png"))
+    except (PerturbationError, PolicyError, EvaluationError, ProbeError) as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        err.print("interrupted: every finished episode is kept; run the same command to continue")
+        raise typer.Exit(130)
+    nom = result["nominal"]
+    lo, hi = nom["success_ci95"]
+    table = Table(title=f"{policy} | most sensitive inputs | {episodes} episodes a cell, seed {seed}",
+                  caption=f"nominal {nom['successes']}/{nom['episodes']} ({lo:.0%}-{hi:.0%}); success: Wilson 95% "
+                          "interval; drop: nominal minus probed, paired by seed (Tango score 95% interval)")
+    for col in ("rank", "channel", "worst offset", "success (95% CI)", "drop (95% CI)", "mean drop"):
+        table.add_column(col, justify="right")
+    for i, row in enumerate(result["ranking"][:top], 1):
+        w = row["worst"]
+        slo, shi = w["success_ci95"]
+        dlo, dhi = w["drop_ci95"]
+        table.add_row(str(i), row["channel"], w["offset_label"],
+                      f"{w['successes']}/{w['episodes']} ({slo:.0%}-{shi:.0%})",
+                      f"{w['drop']:+.0%} ({dlo:+.0%} to {dhi:+.0%})", f"{row['mean_drop']:+.0%}")
+    console.print(table)
+    console.print(f"heat map: {png}; result: {js}", highlight=False, soft_wrap=True, markup=False)
+
+
 def main() -> None:
     app()
 

@@ -1,14 +1,23 @@
 """Resolving a POLICY argument to something that acts on a batch of observations.
 
-POLICY is `scripted`, `random`, a name in `policies/`, or a path to a saved SB3 policy (a
-folder with `model.zip` and `vecnormalize.pkl`, or a `.zip` file).
+POLICY is `scripted`, `random`, a name in `policies/`, a path to a saved SB3 policy (a
+folder with `model.zip` and `vecnormalize.pkl`, or a `.zip` file), or `package.module:Name`, a
+controller of one's own: a class (or a callable without arguments) importable by that name, whose
+instances have `reset()` (called at the start of each episode) and `predict(obs) -> action`, as
+`cranebench.controllers.ScriptedController` does. It runs through the same episodes and store as
+`scripted`, under the name `package.module.Name`, its hash the module's source; it must be
+deterministic given the observations (the episode's seed reaches the env alone), and importable
+in the evaluation's worker processes (an installed package, or a folder on `sys.path`).
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib
+import inspect
 import json
 import pickle
+import re
 import subprocess
 import zipfile
 from dataclasses import dataclass
@@ -19,6 +28,7 @@ import numpy as np
 BUILTIN = ("scripted", "random")
 POLICIES_DIR = Path("policies")
 PACKAGE_POLICIES_DIR = Path(__file__).resolve().parent.parent / "policies"
+CONTROLLER_SPEC = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*$")  # package.module:Name
 
 
 class PolicyError(ValueError):
@@ -28,11 +38,12 @@ class PolicyError(ValueError):
 @dataclass(frozen=True)
 class PolicyRef:
     name: str  # key in the results store
-    kind: str  # "scripted", "random" or "sb3"
+    kind: str  # "scripted", "random", "sb3" or "controller"
     model_path: Path | None = None
     norm_path: Path | None = None
     sha256: str = ""
     n_stack: int = 8
+    target: str = ""  # a controller's package.module:Name
 
 
 def _available(dirs: list[Path]) -> list[str]:
@@ -54,6 +65,11 @@ def resolve(policy: str) -> PolicyRef:
     """Find POLICY; raise PolicyError naming the valid choices."""
     if policy in BUILTIN:
         return PolicyRef(policy, policy)
+    if CONTROLLER_SPEC.match(policy) and not Path(policy).exists():
+        module = load_controller(policy)[1]
+        source = inspect.getsourcefile(module)
+        sha = _hash([Path(source)]) if source else ""
+        return PolicyRef(policy.replace(":", "."), "controller", sha256=sha, target=policy)
     dirs = [POLICIES_DIR, PACKAGE_POLICIES_DIR]
     path = Path(policy)
     if not path.exists():
@@ -81,6 +97,20 @@ def resolve(policy: str) -> PolicyRef:
     if config.exists():
         n_stack = int(json.loads(config.read_text())["config"].get("n_stack", 8))
     return PolicyRef(name, "sb3", model, norm, _hash([model, norm]), n_stack)
+
+
+def load_controller(target: str):
+    """(factory, module) of a controller given as `package.module:Name`; PolicyError if it is not one."""
+    module_name, _, attr = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise PolicyError(f"cannot import {module_name!r} for the controller {target!r}: {exc}") from None
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise PolicyError(f"{module_name} has no controller {attr!r} (a class, or a callable without arguments, "
+                          "whose instances have reset() and predict(obs))")
+    return factory, module
 
 
 def shipped_policy(path: Path | str, root: Path | None = None) -> bool:
@@ -125,6 +155,8 @@ class BatchActor:
             from cranebench.model import load_model
 
             self._nominal = load_model()  # the controller knows the nominal model only
+        elif ref.kind == "controller":
+            self._factory = load_controller(ref.target)[0]
 
     def reset(self, slot: int, episode_seed: int) -> None:
         from cranebench.controllers import RandomController, ScriptedController
@@ -135,6 +167,10 @@ class BatchActor:
             self._ctrl[slot] = ctrl
         elif self.ref.kind == "random":
             self._ctrl[slot] = RandomController(seed=episode_seed)
+        elif self.ref.kind == "controller":
+            ctrl = self._ctrl.get(slot) or self._factory()
+            ctrl.reset()
+            self._ctrl[slot] = ctrl
 
     def act(self, slots: list[int], obs: np.ndarray) -> np.ndarray:
         if self.ref.kind == "sb3":
