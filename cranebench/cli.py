@@ -475,7 +475,7 @@ def compare(
 
 @app.command()
 def curves(
-    runs: Annotated[list[Path], typer.Argument(help="Training run folders, each with train_log.csv (e.g. policies/A).")],
+    runs: Annotated[list[Path], typer.Argument(help="Training run folders, each with train_log.csv (e.g. policies/A-seed1).")],
     out: Annotated[Path, typer.Option(help="Output PNG.")] = Path("learning_curves.png"),
 ) -> None:
     """Plot success rate and curriculum plane height against steps for training runs."""
@@ -483,7 +483,7 @@ def curves(
 
     missing = [str(r) for r in runs if not (r / "train_log.csv").exists()]
     if missing:
-        _fail(f"no train_log.csv in {', '.join(missing)}; give training run folders such as policies/A")
+        _fail(f"no train_log.csv in {', '.join(missing)}; give training run folders such as policies/A-seed1")
     out.parent.mkdir(parents=True, exist_ok=True)
     fig_learning_runs(runs, out)
     console.print(f"wrote {out}")
