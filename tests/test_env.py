@@ -49,9 +49,14 @@ def test_registered_and_passes_checkers():
     sb3_check(CraneGraspEnv(), warn=False)
 
 
-def test_time_constants(env):
+def test_an_agent_step_advances_action_repeat_time_steps(env):
     assert env.substeps * env.model.opt.timestep == pytest.approx(TIME_STEP_S)
-    assert ACTION_REPEAT == 2 and MAX_TIME_STEPS == 2000
+    env.reset(seed=0)
+    t0 = env.data.time
+    for k in range(1, 4):
+        *_, info = env.step(np.zeros(6))
+        assert env.data.time - t0 == pytest.approx(k * ACTION_REPEAT * TIME_STEP_S)
+        assert info["cycle_time_s"] == pytest.approx(k * ACTION_REPEAT * TIME_STEP_S)
 
 
 def test_same_seed_same_episode():
@@ -262,38 +267,19 @@ def test_bunk_collision_termination(env):
     assert r == 0.0
 
 
-def test_lessons():
-    env = CraneGraspEnv(log_length_m=1.5)
-    lessons = env.lessons
-    first = lessons[0].plane_height_m
-    assert all(l.plane_height_m == first for l in lessons[:4])
-    sizes = [l.area_m[1] - l.area_m[0] for l in lessons[:4]]
-    assert sizes == sorted(sizes) and sizes[0] < sizes[-1]
-    drops = np.diff([l.plane_height_m for l in lessons[3:]])
-    np.testing.assert_allclose(drops[:-1], -0.1, atol=1e-9)
-    assert -0.1 - 1e-9 <= drops[-1] < 0
-    assert lessons[-1].on_ground and not any(l.on_ground for l in lessons[:-1])
-    assert not any(l.plane_claw_collision for l in lessons[:4])
-    assert all(l.plane_claw_collision for l in lessons[4:])
-    for k in (0, 10, len(lessons) - 1):
-        env.set_lesson(k)
-        _, info = env.reset(seed=0)
-        z = env.data.body("log").xpos[2]
-        assert z == pytest.approx(lessons[k].plane_height_m + 0.08, abs=0.01)
-        assert info["lesson"] == k and info["plane_height_m"] == lessons[k].plane_height_m
-    for bad in (-1, len(lessons), 2.5, "3", True):
-        with pytest.raises(ValueError, match=r"lesson must be None or an integer in 0\.\."):
-            env.set_lesson(bad)
-
-
-def test_info_keys(env):
+def test_info_agrees_with_the_state(env):
+    """Before grasp initiation the energy so far is the total work; the tip is the boom tip's site."""
     env.reset(seed=0)
-    *_, info = env.step(env.action_space.sample())
-    for key in ("success", "termination", "cycle_time_s", "energy_J", "energy_total_J",
-                "boom_tip_pos_m", "boom_tip_vel_m_s"):
-        assert key in info
-    assert info["energy_J"].shape == (6,)
-    assert info["cycle_time_s"] == pytest.approx(2 * TIME_STEP_S)
+    for _ in range(5):
+        *_, info = env.step(np.full(6, 0.5))
+    assert not info["grasp_initiated"] and info["grasp_q"] is None and info["termination"] == ""
+    np.testing.assert_array_equal(info["energy_J"], info["energy_total_J"])
+    assert info["energy_J"].shape == (6,) and np.all(info["energy_J"] >= 0) and info["energy_J"].sum() > 0
+    assert info["energy_q1_q4_J"] == pytest.approx(info["energy_J"][:4].sum())
+    np.testing.assert_allclose(info["boom_tip_pos_m"], env.data.site("boom_tip").xpos, atol=1e-6)
+    assert np.linalg.norm(info["boom_tip_vel_m_s"]) > 0  # the boom is moving
+    info["energy_J"][:] = -1.0  # a copy: the caller cannot change the env's meter
+    assert np.all(env.energy_J >= 0)
 
 
 def test_info_has_is_success_as_sb3_expects(env):

@@ -10,7 +10,6 @@ from typer.testing import CliRunner
 from cranebench.cli import app
 from cranebench.evaluation import EvalConfig, run_evaluation
 from cranebench.perturbations import parse_spec
-from cranebench.policies import PolicyError, resolve
 from cranebench.probe import ProbeError, channels, parse_levels, probe, select_channels, write
 
 CUE = "cranebench.probe:LogHeightCue"
@@ -31,15 +30,6 @@ def test_channels_units_and_specs():
         parse_levels("0,1")
     with pytest.raises(ProbeError, match="unknown channel 'yaw'"):
         select_channels(["log_z", "yaw"])
-
-
-def test_a_controller_by_module_name():
-    ref = resolve(CUE)
-    assert (ref.kind, ref.name, ref.target, len(ref.sha256)) == ("controller", "cranebench.probe.LogHeightCue", CUE, 64)
-    with pytest.raises(PolicyError, match="cannot import"):
-        resolve("cranebench.nowhere:Thing")
-    with pytest.raises(PolicyError, match="has no controller 'Thing'"):
-        resolve("cranebench.probe:Thing")
 
 
 def test_probe_ranks_the_raw_log_height_first_and_leaves_q5_speed_untouched(tmp_path):

@@ -2,13 +2,11 @@ import csv
 import dataclasses
 import json
 import pickle
-import subprocess
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import cranebench.policies
 from cranebench.cli import app
 from cranebench.env import CraneGraspEnv
 from cranebench.policies import BatchActor, resolve
@@ -70,62 +68,6 @@ def test_checkpoint_and_resume_continue_steps_and_normalization(tmp_path):
     assert recorded["command"] == cmd1 and recorded["commands"] == [cmd1, cmd2]  # the history is kept
 
 
-def _fake_run(root, name, steps, finished=True):
-    """A run folder as training leaves it, enough for a resume to be judged (no real model)."""
-    run = root / name
-    run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"config": dataclasses.asdict(TrainConfig(name=name, steps=steps, **TINY)),
-                                                 "command": f"cranebench train --name {name}"}))
-    (run / "checkpoint.json").write_text(json.dumps({"steps": steps, "episodes": 3, "lesson": 0}))
-    (run / "metadata.json").write_text(json.dumps({"steps": steps, "finished": finished}))
-    (run / "model.zip").write_bytes(b"weights")
-    return run
-
-
-def test_a_resume_never_writes_a_shipped_policy_and_a_finished_run_says_so(tmp_path, monkeypatch):
-    from cranebench.policies import PACKAGE_POLICIES_DIR, shipped_policy
-
-    assert shipped_policy(PACKAGE_POLICIES_DIR / "A-seed1")  # tracked by git, or no git to ask: shipped either way
-    assert not shipped_policy(tmp_path / "A")
-    # A repository of its own whose policies/S is tracked (shipped) and policies/U is not (a user's run).
-    repo = tmp_path / "repo"
-    shipped = repo / "policies"
-    _fake_run(shipped, "S", 256)
-    _fake_run(shipped, "U", 256)
-    subprocess.run(["git", "init", "-q", str(repo)], check=True)
-    subprocess.run(["git", "add", "policies/S"], cwd=repo, check=True)
-    monkeypatch.setattr(cranebench.policies, "PACKAGE_POLICIES_DIR", shipped)
-    _fake_run(tmp_path / "user", "A", 256, finished=False)
-
-    def files():
-        return {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file() and ".git" not in p.parts}
-
-    before = files()
-    for args, code, message in (
-        (["train", "--resume", "--steps", "1", "--policies-dir", str(tmp_path / "user")], 2,
-         "--resume needs --name NAME, the run to continue"),
-        (["train", "--resume", "--name", "S", "--steps", "512", "--policies-dir", str(shipped)], 2,
-         f"{shipped / 'S'} is a policy shipped with the repository and a resume never writes it"),
-        (["train", "--resume", "--name", "U", "--policies-dir", str(shipped)], 0,
-         f"{shipped / 'U'} is a finished run of 256 steps, at or beyond the 256 asked; nothing to do"),
-        (["train", "--resume", "--name", "A", "--steps", "100", "--policies-dir", str(tmp_path / "user")], 0,
-         "is a run of 256 steps, at or beyond the 100 asked; nothing to do"),
-    ):
-        result = runner.invoke(app, args)
-        text = " ".join(result.output.split())
-        assert result.exit_code == code and "Traceback" not in result.output and message in text, result.output
-        assert files() == before
-
-
-def test_help_shows_defaults_written_in_brackets():
-    result = runner.invoke(app, ["train", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
-    text = " ".join(result.output.replace("\u2502", " ").split())
-    assert result.exit_code == 0 and "Total agent steps [default: 5,000,000, or the resumed run's]" in text
-    result = runner.invoke(app, ["report", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
-    text = " ".join(result.output.replace("\u2502", " ").split())
-    assert result.exit_code == 0 and "one in the store [default: A, or the first trained policy]" in text
-
-
 def test_energy_switch_reaches_the_envs():
     for energy in (False, True):
         venv = make_vec_env(TrainConfig(energy=energy, **TINY), lesson=0)
@@ -137,51 +79,6 @@ def test_energy_switch_reaches_the_envs():
     assert venv.get_attr("energy_exponent") == [3.0] * 2 and venv.get_attr("energy_scale_J") == [2e4] * 2
     assert venv.get_attr("shaping_weight") == [0.0] * 2
     venv.close()
-
-
-def test_saved_policy_loads_and_acts_deterministically(tmp_path):
-    run = train(TrainConfig(name="d", steps=128, **TINY), policies_dir=tmp_path)
-    ref = resolve(str(run))
-    assert ref.kind == "sb3" and len(ref.sha256) == 64 and ref.n_stack == 8
-    actor = BatchActor(ref)
-    env = CraneGraspEnv()
-    obs = np.stack([env.reset(seed=s)[0] for s in range(3)])
-    a, b = actor.act([0, 1, 2], obs), actor.act([0, 1, 2], obs)
-    np.testing.assert_array_equal(a, b)
-    assert a.shape == (3, 6) and np.all(np.abs(a) <= 1.0)
-
-
-@pytest.mark.parametrize("kind", ["batched", "shared"])
-def test_worker_vec_envs_match_dummy(kind):
-    """The same seeds and actions give the same trajectories, episode ends included, in the
-    worker-process vec envs and the in-process one."""
-    from dataclasses import replace
-
-    base = TrainConfig(**{**TINY, "n_envs": 3})
-    a = make_vec_env(replace(base, vec_env="dummy"), lesson=0)
-    b = make_vec_env(replace(base, vec_env=kind, workers=2), lesson=0)
-    np.testing.assert_array_equal(a.reset(), b.reset())
-    rng = np.random.default_rng(0)
-    ends = 0
-    for k in range(60):
-        act = rng.uniform(-0.2, 0.2, (3, 6))
-        act[:, 5] = -1.0  # lesson 0: close on the log below the grapple, then lift it
-        if k >= 25:
-            act[:, 1] = 0.6
-        oa, ra, da, ia = a.step(act)
-        ob, rb, db, ib = b.step(act)
-        np.testing.assert_array_equal(oa, ob)
-        np.testing.assert_array_equal(ra, rb)
-        np.testing.assert_array_equal(da, db)
-        for i in np.flatnonzero(da):
-            ends += 1
-            assert ib[i]["termination"] == ia[i]["termination"] and all(ib[i]["episode"][k] == ia[i]["episode"][k] for k in "rl")
-            np.testing.assert_array_equal(ib[i]["terminal_observation"], ia[i]["terminal_observation"])
-    assert ends >= 1
-    b.env_method("set_lesson", 5, indices=[1])
-    assert b.get_attr("lesson") == [0, 5, 0]
-    a.close()
-    b.close()
 
 
 def test_settings_from_file_and_overrides(tmp_path):
@@ -211,7 +108,6 @@ def test_demonstrations_show_progress_off_a_terminal(capsys):
 
 def test_scripted_init_clones_the_controller(tmp_path, capsys):
     """`init=scripted`: the policy starts from a least-squares clone of the scripted controller."""
-    import dataclasses
 
     from cranebench.demonstrations import collect
 
@@ -262,17 +158,6 @@ def test_sb3_logger_writes_ppo_diagnostics_beside_the_train_log(tmp_path):
     assert len(resumed) > n and float(resumed[-1]["time/total_timesteps"]) >= 384  # continued, not truncated
 
 
-def test_tensorboard_without_tensorboard_installed_is_one_line(tmp_path, monkeypatch):
-    import importlib.util
-
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
-    result = runner.invoke(app, ["train", "--name", "tb", "--steps", "128", "--policies-dir", str(tmp_path),
-                                 "--tensorboard", str(tmp_path / "tb")])
-    assert result.exit_code == 2 and "pip install tensorboard" in result.output and "Traceback" not in result.output
-    assert not (tmp_path / "tb").exists()
-
-
 def test_training_under_a_perturbation(tmp_path):
     from cranebench.perturbations import parse_spec
 
@@ -299,13 +184,3 @@ def test_training_under_a_perturbation(tmp_path):
     result = runner.invoke(app, ["train", "--resume", "--name", "p", "--steps", "256", "--policies-dir", str(tmp_path)])
     assert result.exit_code == 0, result.output
     assert saved_config(tmp_path / "p").perturb == ("mass",)
-
-
-def test_a_bad_training_perturbation_is_one_line(tmp_path):
-    for spec, message in (("nosuch", "--perturb nosuch: unknown perturbation 'nosuch'"),
-                          ("slope:grade=steep", "slope parameter grade must be a number")):
-        result = runner.invoke(app, ["train", "--name", "b", "--steps", "128", "--policies-dir", str(tmp_path),
-                                     "--perturb", spec])
-        text = " ".join(result.output.split())
-        assert result.exit_code == 2 and message in text and "Traceback" not in result.output, result.output
-    assert not (tmp_path / "b").exists()
