@@ -13,6 +13,7 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
@@ -203,7 +204,8 @@ class ValueWarmupCallback(BaseCallback):
 
 
 def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, name: str, total_steps: int,
-                       advance_success: float, window: int, checkpoint_every: int, save, evaluate=None,
+                       advance_success: float, window: int, checkpoint_every: int, save: Callable[[Any, Path, dict], None],
+                       evaluate: Callable[[Any, Any], bool] | None = None,
                        warmup_rollouts: int = 0, steps_per_rollout: int = 0) -> CallbackList:
     callbacks = [EpisodeStatsCallback(progress), CurriculumCallback(progress, advance_success, window),
                  CheckpointCallback(progress, run_dir, checkpoint_every, save, evaluate),

@@ -25,6 +25,7 @@ import math
 import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pandas as pd
 
@@ -38,6 +39,9 @@ from cranebench.stats import (
     paired_difference_interval,
     paired_mean_difference,
 )
+
+if TYPE_CHECKING:
+    from rich.table import Table
 
 ALPHA = 0.05
 METRICS = ("success", "cycle time", "energy")
@@ -310,7 +314,7 @@ def to_markdown(comparison: Comparison) -> str:
                       "\n\n".join(caption(comparison)), ""])
 
 
-def rich_table(comparison: Comparison):
+def rich_table(comparison: Comparison) -> Table:
     from rich.table import Table
 
     table = Table(title=f"A = {comparison.a.spec}   B = {comparison.b.spec}   seed {comparison.seed}")

@@ -16,11 +16,17 @@ import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
 from cranebench.episodes import run_episode
 from cranebench.seeding import DEMONSTRATIONS, demo_seed, stream_rng
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.vec_env import VecNormalize
 
 NOISE_LEVELS = (0.0, 0.15, 0.3)  # std of the executed-action noise, cycled over episodes
 
@@ -33,13 +39,14 @@ class Demonstrations:
     successes: int
 
 
-def actor_parameters(policy) -> list:
+def actor_parameters(policy: ActorCriticPolicy) -> list:
     """The parameters of an SB3 actor-critic policy's mean action (not the critic, not the std)."""
     return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
 
 
 @contextmanager
-def progress_line(description: str, total: int, unit: str, every: int, show: bool = True):
+def progress_line(description: str, total: int, unit: str, every: int,
+                  show: bool = True) -> Iterator[Callable[..., None]]:
     """Yields `update(done, note="")`: a rich progress bar on a terminal; off one, a line every
     `every` units and at the end. Nothing when `show` is false."""
     if not show:
@@ -103,7 +110,7 @@ def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int, show
     return Demonstrations(np.asarray(actor.obs, np.float32), np.asarray(actor.labels, np.float32), episodes, successes)
 
 
-def fit_normalizer(venv, demos: Demonstrations) -> None:
+def fit_normalizer(venv: VecNormalize, demos: Demonstrations) -> None:
     """Start a VecNormalize's observation statistics from the demonstrations."""
     rms = venv.obs_rms
     rms.mean = demos.obs.mean(axis=0).astype(np.float64)
@@ -111,7 +118,7 @@ def fit_normalizer(venv, demos: Demonstrations) -> None:
     rms.count = float(len(demos.obs))
 
 
-def behaviour_clone(model, venv, demos: Demonstrations, epochs: int, seed: int,
+def behaviour_clone(model: PPO, venv: VecNormalize, demos: Demonstrations, epochs: int, seed: int,
                     lr: float = 1e-3, batch_size: int = 512, show: bool = False, every: int = 10) -> float:
     """Fit the policy's mean action to the labels by least squares; returns the final MSE. With
     `show`, a progress bar (a line every `every` epochs off a terminal)."""

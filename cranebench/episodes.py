@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
+import gymnasium as gym
 import numpy as np
 
 
@@ -24,7 +25,7 @@ class Actor(Protocol):
     def act(self, obs: np.ndarray) -> np.ndarray: ...
 
 
-def run_episode(env, actor: Actor, seed: int | None, options: dict | None = None) -> dict[str, Any]:
+def run_episode(env: gym.Env, actor: Actor, seed: int | None, options: dict | None = None) -> dict[str, Any]:
     """Reset `env` (seeded `seed`) and `actor`, step until the episode terminates or is truncated;
     return the last step's info (termination, success, cycle time, energy, ...)."""
     obs, _ = env.reset(seed=seed, options=options)

@@ -41,14 +41,14 @@ import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import pandas as pd
 
 from cranebench import ENV_ID, __version__
 from cranebench.model import ACTUATORS
-from cranebench.perturbations import parse_spec
+from cranebench.perturbations import Perturbation, parse_spec
 from cranebench.policies import BatchActor, PolicyRef, resolve
 from cranebench.seeding import episode_seed
 from cranebench.stats import (
@@ -133,14 +133,14 @@ def require_ray() -> None:
         raise EvaluationError(f"--backend ray needs Ray, which is not installed: {RAY_INSTALL}") from None
 
 
-def condition_name(config: EvalConfig, perturbations) -> str:
+def condition_name(config: EvalConfig, perturbations: Sequence[Perturbation]) -> str:
     """The store's name of the condition: the perturbations' key, and the design's after it."""
     if config.design is None:
         return condition_key(perturbations)
     return f"{condition_key(perturbations)}+{config.design.key}" if perturbations else config.design.key
 
 
-def run_dir(config: EvalConfig, ref: PolicyRef, perturbations) -> Path:
+def run_dir(config: EvalConfig, ref: PolicyRef, perturbations: Sequence[Perturbation]) -> Path:
     return Path(config.results_dir) / ref.name / condition_name(config, perturbations) / f"seed{config.seed}"
 
 
@@ -184,7 +184,8 @@ def _driver_alive(pid: int) -> bool:
 TRACE_COLUMNS = ["t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s"]
 
 
-def simulate(config: EvalConfig, ref: PolicyRef, episodes: list[int], emit, alive=lambda: True) -> None:
+def simulate(config: EvalConfig, ref: PolicyRef, episodes: list[int], emit: Callable[[dict, Any], None],
+             alive: Callable[[], bool] = lambda: True) -> None:
     """Run `episodes` with `config.batch` envs in lockstep, one batched policy call per step.
 
     Calls `emit(record, trace)` as each episode finishes; `trace` is the episode's
@@ -421,7 +422,8 @@ def _read_records(path: Path) -> list[dict]:
     return records
 
 
-def run_evaluation(config: EvalConfig, progress=None, command: str | None = None) -> pd.DataFrame:
+def run_evaluation(config: EvalConfig, progress: Callable[[int, int, int, float], None] | None = None,
+                   command: str | None = None) -> pd.DataFrame:
     """Run (or finish) an evaluation and return its per-episode records, sorted by episode.
 
     `progress`, if given, is called as progress(done, total, successes, elapsed_s) after each

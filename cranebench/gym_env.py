@@ -28,14 +28,17 @@ evaluation builds `CraneGraspEnv` directly and never switches perturbations.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
+
+import numpy as np
 
 from cranebench import PRESET_VARIANTS, variant_id  # noqa: F401  (registered in cranebench/__init__.py)
 from cranebench.env import CraneGraspEnv
 from cranebench.perturbations import PACKAGE_PRESETS_DIR, Perturbation, PerturbationError, parse_spec
 
 
-def resolve_perturbations(items, local_presets: bool = True) -> tuple[Perturbation, ...]:
+def resolve_perturbations(items: str | Perturbation | Iterable[str | Perturbation] | None,
+                          local_presets: bool = True) -> tuple[Perturbation, ...]:
     """Specs (strings) and `Perturbation`s as one tuple of perturbations, in order.
 
     `local_presets`: whether a `perturbations/` folder in the working directory may define the
@@ -110,7 +113,7 @@ class CraneGraspGymEnv(CraneGraspEnv):
         self.perturbation_values = {}
         self._specs = tuple(p.spec_string() for p in new)
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         if options and options.get("perturbations") is not None:
             self.set_perturbations(options["perturbations"])
         return super().reset(seed=seed, options=options)

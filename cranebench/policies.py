@@ -22,6 +22,8 @@ import subprocess
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import Any, Callable
 
 import numpy as np
 
@@ -99,7 +101,7 @@ def resolve(policy: str) -> PolicyRef:
     return PolicyRef(name, "sb3", model, norm, _hash([model, norm]), n_stack)
 
 
-def load_controller(target: str):
+def load_controller(target: str) -> tuple[Callable[[], Any], ModuleType]:
     """(factory, module) of a controller given as `package.module:Name`; PolicyError if it is not one."""
     module_name, _, attr = target.partition(":")
     try:

@@ -535,7 +535,7 @@ def _energies(e: Evaluation) -> np.ndarray:
     return r.loc[r["success"], "energy_q1_q4_J"].to_numpy(float) / 1e3
 
 
-def fig_energy(evals, path: Path) -> bool:
+def fig_energy(evals: list[Evaluation], path: Path) -> bool:
     """Histograms of the q1-q4 energy of successful nominal cycles, one row per policy, on bins
     common to all rows (paper Fig. 3)."""
     plt = _plt()
@@ -559,7 +559,7 @@ def fig_energy(evals, path: Path) -> bool:
     return _finish(fig, path)
 
 
-def fig_energy_conditions(evals, path: Path, policies: list[str] | None = None) -> bool:
+def fig_energy_conditions(evals: list[Evaluation], path: Path, policies: list[str] | None = None) -> bool:
     """Empirical CDFs of the energy of successful cycles, one panel per policy, one line per
     condition (nominal in black), on a common energy axis."""
     plt = _plt()
@@ -595,7 +595,7 @@ def fig_energy_conditions(evals, path: Path, policies: list[str] | None = None) 
     return _finish(fig, path)
 
 
-def fig_tip_profiles(evals, path: Path, policies: list[str] | None = None, cycles: int = 5) -> bool:
+def fig_tip_profiles(evals: list[Evaluation], path: Path, policies: list[str] | None = None, cycles: int = 5) -> bool:
     """Boom-tip speed, acceleration and jerk (paper Fig. 4) over the first `cycles` stored nominal
     episodes of each policy, drawn end to end: one column per policy, each row on one scale."""
     plt = _plt()
@@ -723,7 +723,7 @@ def _termination_styles(evals) -> dict[str, tuple[str, str]]:
     return {t: (f"C{(i + 3) % 10}", TERMINATION_MARKERS[i % len(TERMINATION_MARKERS)]) for i, t in enumerate(kinds)}
 
 
-def fig_failure_map(evals, path: Path, policies: list[str] | None = None,
+def fig_failure_map(evals: list[Evaluation], path: Path, policies: list[str] | None = None,
                     conditions: list[str] | None = None) -> bool:
     """Where the log lay in the failed episodes, marked by how each ended, successes in grey:
     one row per condition, one column per policy."""
@@ -780,7 +780,7 @@ def fig_failure_map(evals, path: Path, policies: list[str] | None = None,
     return True
 
 
-def fig_grasp_posture(evals, path: Path) -> bool:
+def fig_grasp_posture(evals: list[Evaluation], path: Path) -> bool:
     """The posture q1-q6 at grasp initiation (records' grasp_q*), nominal task: one panel per
     actuator, the policies side by side (box and every episode that grasped; red crosses: grasped,
     then failed)."""
@@ -827,7 +827,7 @@ def param_label(kind: str, key: str) -> str:
     return f"{kind} {key}" + (f" ({unit})" if unit else "")
 
 
-def sweep_curves(evals) -> dict[tuple[str, str], dict[str, list[tuple[float, int, int]]]]:
+def sweep_curves(evals: list[Evaluation]) -> dict[tuple[str, str], dict[str, list[tuple[float, int, int]]]]:
     """Robustness curves in the store: {(kind, param): {policy: [(value, successes, episodes), ...]}}
     for every single-perturbation condition family of one policy with three or more values of one
     parameter (the others equal)."""
@@ -850,7 +850,7 @@ def sweep_curves(evals) -> dict[tuple[str, str], dict[str, list[tuple[float, int
     return curves
 
 
-def fig_sweeps(evals, path: Path) -> bool:
+def fig_sweeps(evals: list[Evaluation], path: Path) -> bool:
     """Success against each swept parameter, one panel per parameter (its name and unit on the
     axis), one curve per policy; a point with another episode count than most of its panel's
     (e.g. the paper preset's 1,000 episodes inside a 100-episode sweep) is drawn hollow and

@@ -38,7 +38,7 @@ import warnings
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 import pandas as pd
@@ -46,6 +46,9 @@ import pandas as pd
 from cranebench.perturbations import KINDS, Perturbation, PerturbationError, parse_spec
 from cranebench.seeding import BOOTSTRAP, derive_seed
 from cranebench.store import atomic_write_text
+
+if TYPE_CHECKING:
+    from cranebench.evaluation import EvalConfig
 
 METHODS = ("sobol", "morris")
 OUTPUTS = (("success", "success"), ("cycle_time_s", "cycle time (s), successful episodes"),
@@ -368,7 +371,7 @@ def write_analysis(analysis: dict, folder: Path) -> Path:
 # -- running ---------------------------------------------------------------------------------
 def sensitivity_config(policy: str, params: list[str], method: str = "sobol", n: int = 64, seed: int = 0,
                        levels: int = 4, perturb: tuple[str, ...] = (), results_dir: str | Path = "results",
-                       workers: int = 1, batch: int = 8, backend: str = "local", address: str | None = None):
+                       workers: int = 1, batch: int = 8, backend: str = "local", address: str | None = None) -> EvalConfig:
     """The evaluation config of a design (PerturbationError or EvaluationError if input is bad)."""
     from cranebench.evaluation import EvalConfig
 
@@ -402,7 +405,8 @@ def finish(frame: pd.DataFrame) -> dict:
 
 def sensitivity(policy: str, params: list[str], method: str = "sobol", n: int = 64, seed: int = 0, levels: int = 4,
                 perturb: tuple[str, ...] = (), results_dir: str | Path = "results", workers: int = 1,
-                batch: int = 8, progress=None, command: str | None = None) -> tuple[pd.DataFrame, dict]:
+                batch: int = 8, progress: Callable[[int, int, int, float], None] | None = None,
+                command: str | None = None) -> tuple[pd.DataFrame, dict]:
     """The notebook face of `cranebench sensitivity`: run (or resume) the design, return its
     records and the analysis."""
     from cranebench.evaluation import run_evaluation

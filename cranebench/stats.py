@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import optimize
 from scipy import stats as sps
 
@@ -62,7 +63,7 @@ def _paired(a, b) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
-def paired_counts(a, b) -> tuple[int, int, int, int]:
+def paired_counts(a: ArrayLike, b: ArrayLike) -> tuple[int, int, int, int]:
     """(n11, n10, n01, n00) of paired boolean arrays `a`, `b` of shape (n,): both succeed, only `a`,
     only `b`, neither."""
     a, b = _paired(a, b)
@@ -92,7 +93,7 @@ def _ratio_score(theta: float, n11: int, n10: int, n01: int, n00: int) -> float:
     return num / math.sqrt(var)
 
 
-def retention_score_interval(perturbed, nominal, level: float = 0.95) -> tuple[float, float, float]:
+def retention_score_interval(perturbed: ArrayLike, nominal: ArrayLike, level: float = 0.95) -> tuple[float, float, float]:
     """Retention = mean(perturbed) / mean(nominal) over paired episodes, with a score interval.
 
     The interval is the set of ratios theta that the score test for a ratio of two correlated
@@ -144,7 +145,7 @@ def retention_score_interval(perturbed, nominal, level: float = 0.95) -> tuple[f
     return (float(point), float(lo), float(hi))
 
 
-def paired_difference_interval(a, b, level: float = 0.95) -> tuple[float, float, float]:
+def paired_difference_interval(a: ArrayLike, b: ArrayLike, level: float = 0.95) -> tuple[float, float, float]:
     """mean(a) - mean(b) over paired episodes with Tango's score interval (Tango 1998, Stat Med
     17:891).
 
@@ -185,7 +186,7 @@ def paired_difference_interval(a, b, level: float = 0.95) -> tuple[float, float,
     return (float(point), float(lo), float(hi))
 
 
-def mcnemar_exact(a, b) -> float:
+def mcnemar_exact(a: ArrayLike, b: ArrayLike) -> float:
     """Two-sided exact McNemar p-value of paired successes `a` against `b`: the binomial test of
     n10 successes in n10 + n01 discordant pairs at probability 1/2; 1.0 with no discordant pair."""
     _, n10, n01, _ = paired_counts(a, b)
@@ -194,7 +195,7 @@ def mcnemar_exact(a, b) -> float:
     return float(sps.binomtest(n10, n10 + n01, 0.5).pvalue)
 
 
-def holm(pvalues) -> np.ndarray:
+def holm(pvalues: ArrayLike) -> np.ndarray:
     """Holm step-down adjusted p-values, in the order given; reject where adjusted <= alpha.
 
     p_(i) (the i-th smallest of m) becomes max over j <= i of min(1, (m - j + 1) p_(j)). This
@@ -218,7 +219,7 @@ def holm(pvalues) -> np.ndarray:
 
 
 # -- means and paired differences of continuous outcomes -----------------------------------------
-def mean_interval(x, level: float = 0.95) -> tuple[float, float, float]:
+def mean_interval(x: ArrayLike, level: float = 0.95) -> tuple[float, float, float]:
     """Mean of `x` (shape (n,), e.g. the cycle times of the successful cycles) with a Student t
     interval: mean +- t_{n-1} s / sqrt(n).
 
@@ -242,7 +243,7 @@ def mean_interval(x, level: float = 0.95) -> tuple[float, float, float]:
     return (mean, mean - half, mean + half)
 
 
-def paired_mean_difference(a, b, level: float = 0.95) -> tuple[float, float, float, float]:
+def paired_mean_difference(a: ArrayLike, b: ArrayLike, level: float = 0.95) -> tuple[float, float, float, float]:
     """mean(a - b) over paired values (shape (n,) each) with its t interval and the two-sided paired
     t test's p-value, which agree: p < 1 - level exactly where the interval excludes 0.
 

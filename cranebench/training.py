@@ -10,6 +10,7 @@ import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -32,6 +33,15 @@ from cranebench.episodes import ModelActor, run_episode
 from cranebench.seeding import checkpoint_seed
 from cranebench.settings import coerce, split_pair
 from cranebench.store import atomic_path, atomic_write_text
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import CallbackList
+    from stable_baselines3.common.logger import Logger
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+    from cranebench.callbacks import RunProgress
+    from cranebench.env import CraneGraspEnv
 
 __all__ = ["TrainConfig", "train", "train_or_resume", "train_seeds", "make_vec_env", "BEST_DIR", "MODEL_FILE",
            "NORM_FILE", "CONFIG_FILE", "LOG_FILE", "EVAL_FILE", "META_FILE", "STATE_FILE", "DEMO_FILE", "POLICIES_DIR"]
@@ -161,7 +171,7 @@ def _make_env(kwargs: dict, lesson: int, seed: int):
     return thunk
 
 
-def make_vec_env(config: TrainConfig, lesson: int):
+def make_vec_env(config: TrainConfig, lesson: int) -> VecEnv:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     thunks = [_make_env(config.training_env_kwargs(), lesson, config.seed * 1000 + i) for i in range(config.n_envs)]
@@ -181,7 +191,7 @@ def make_vec_env(config: TrainConfig, lesson: int):
     return VecMonitor(venv)
 
 
-def run_callbacks(config: TrainConfig, run_dir: Path, state: dict):
+def run_callbacks(config: TrainConfig, run_dir: Path, state: dict) -> tuple[CallbackList, RunProgress]:
     """The run's callbacks (`cranebench.callbacks`) over one `RunProgress` restored from `state`."""
     from cranebench.callbacks import RunProgress, training_callbacks
 
@@ -233,7 +243,7 @@ class _ResumableCSVOutputFormat:
         return out
 
 
-def sb3_logger(config: TrainConfig, run_dir: Path):
+def sb3_logger(config: TrainConfig, run_dir: Path) -> Logger:
     """SB3's logger for a run: `sb3_log.csv` in the run folder, and TensorBoard events under
     `config.tensorboard / config.name` when set."""
     from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
@@ -246,7 +256,7 @@ def sb3_logger(config: TrainConfig, run_dir: Path):
     return Logger(folder=str(run_dir), output_formats=formats)
 
 
-def evaluate_deterministic(model, venv, env, episodes: int) -> dict:
+def evaluate_deterministic(model: PPO, venv: VecNormalize, env: CraneGraspEnv, episodes: int) -> dict:
     """Success, cycle time and energy of the deterministic policy in `env` (the full task),
     observations normalized by `venv`'s statistics, episodes seeded `cranebench.seeding.checkpoint_seed(i)`."""
     actor = ModelActor(model, venv)
@@ -262,7 +272,7 @@ def evaluate_deterministic(model, venv, env, episodes: int) -> dict:
             "mean_energy_J": float(np.mean(energies)) if energies else 0.0}
 
 
-def save_checkpoint(model, run_dir: Path, state: dict) -> None:
+def save_checkpoint(model: PPO, run_dir: Path, state: dict) -> None:
     """Write model, normalization statistics and counters; each file atomically."""
     with atomic_path(run_dir / MODEL_FILE) as tmp:
         model.save(tmp)
@@ -275,7 +285,7 @@ def _write_json(path: Path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, default=float) + "\n")
 
 
-def linear_schedule(initial: float):
+def linear_schedule(initial: float) -> Callable[[float], float]:
     return lambda progress_remaining: progress_remaining * initial
 
 

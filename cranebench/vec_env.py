@@ -13,7 +13,13 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.env_util import is_wrapped
-from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper, VecEnv
+from stable_baselines3.common.vec_env.base_vec_env import (
+    CloudpickleWrapper,
+    VecEnv,
+    VecEnvIndices,
+    VecEnvObs,
+    VecEnvStepReturn,
+)
 
 
 def _serve(cmd: str, data, envs: list, remote) -> bool:
@@ -105,13 +111,13 @@ class BatchedSubprocVecEnv(VecEnv):
         for remote, part in zip(self.remotes, self._slices):
             remote.send(("step", [actions[i] for i in part]))
 
-    def step_wait(self):
+    def step_wait(self) -> VecEnvStepReturn:
         results = [r for remote in self.remotes for r in remote.recv()]
         obs, rewards, dones, infos, reset_infos = zip(*results)
         self.reset_infos = list(reset_infos)
         return np.stack(obs), np.array(rewards, dtype=np.float32), np.array(dones), list(infos)
 
-    def reset(self):
+    def reset(self) -> VecEnvObs:
         for remote, part in zip(self.remotes, self._slices):
             remote.send(("reset", [(self._seeds[i], self._options[i]) for i in part]))
         results = [r for remote in self.remotes for r in remote.recv()]
@@ -130,20 +136,21 @@ class BatchedSubprocVecEnv(VecEnv):
             out.extend(self.remotes[w].recv())
         return out
 
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
+                   **method_kwargs: Any) -> list[Any]:
         return self._gather("call", lambda local: (method_name, method_args, method_kwargs, local), indices)
 
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         return self._gather("get", lambda local: (attr_name, local), indices)
 
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
         owners = self._owners(indices)
         for w, local in owners.items():
             self.remotes[w].send(("set", (attr_name, value, local)))
         for w in owners:
             self.remotes[w].recv()
 
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return self._gather("wrapped", lambda local: (wrapper_class, local), indices)
 
     def close(self) -> None:
@@ -239,7 +246,7 @@ class SharedMemoryVecEnv(BatchedSubprocVecEnv):
         for remote in self.remotes:
             remote.send(("step", None))
 
-    def step_wait(self):
+    def step_wait(self) -> VecEnvStepReturn:
         infos = [{} for _ in range(self.num_envs)]
         self.reset_infos = [{} for _ in range(self.num_envs)]
         for remote in self.remotes:
@@ -248,7 +255,7 @@ class SharedMemoryVecEnv(BatchedSubprocVecEnv):
         a = self._arr
         return a["obs"].copy(), a["rewards"].astype(np.float32), a["dones"].copy(), infos
 
-    def reset(self):
+    def reset(self) -> VecEnvObs:
         for remote, part in zip(self.remotes, self._slices):
             remote.send(("reset", [(self._seeds[i], self._options[i]) for i in part]))
         self.reset_infos = [info for remote in self.remotes for info in remote.recv()]

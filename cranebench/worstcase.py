@@ -35,6 +35,7 @@ import math
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import pandas as pd
@@ -51,6 +52,9 @@ from cranebench.sensitivity import (
 )
 from cranebench.stats import wilson_interval
 from cranebench.store import atomic_write_text
+
+if TYPE_CHECKING:
+    from cranebench.evaluation import EvalConfig
 
 SEARCH_METHODS = ("auto", "cma", "grid")
 SIGMA0 = 0.3  # CMA-ES initial step, in units of each parameter's range
@@ -151,7 +155,7 @@ def _clean(v):
 def search_config(policy: str, params: list[str], budget: int = 64, episodes: int = 20, seed: int = 0,
                   method: str = "auto", popsize: int | None = None, perturb: tuple[str, ...] = (),
                   results_dir: str | Path = "results", workers: int = 1, batch: int = 8, backend: str = "local",
-                  address: str | None = None):
+                  address: str | None = None) -> tuple[EvalConfig, int]:
     """The evaluation config of an empty search, and the number of candidates it may run."""
     from cranebench.evaluation import EvalConfig, EvaluationError
 
@@ -190,7 +194,8 @@ def _run(config, search: Search, run) -> pd.DataFrame:
     return run(dataclasses.replace(config, design=search, episodes=search.episodes))
 
 
-def worst_case(config, budget: int, run=None, on_generation=None) -> tuple[pd.DataFrame, dict]:
+def worst_case(config: EvalConfig, budget: int, run: Callable[[EvalConfig], pd.DataFrame] | None = None,
+               on_generation: Callable[..., None] | None = None) -> tuple[pd.DataFrame, dict]:
     """Run (or continue) the search of `config` (`search_config`) within `budget` candidates.
 
     `run(config) -> frame` runs an evaluation (default `run_evaluation`); `on_generation(done,
