@@ -48,14 +48,18 @@ def _command_line() -> str:
 def demo(
     episodes: Annotated[int, typer.Option(help="Episodes to run.")] = 20,
     seed: Annotated[int, typer.Option(help="Base seed; episodes are seeded as `cranebench eval scripted --seed` seeds them.")] = 0,
+    profile: Annotated[str, typer.Option(help="The scripted controller's profile: reference (the tables' baseline), fast or eco (the demonstrators).")] = "reference",
 ) -> None:
     """Run the scripted controller on the full task and print success rate, cycle time and energy."""
+    from cranebench.controllers import PROFILES
     from cranebench.demo import run_demo
 
     if episodes <= 0:
         _fail(f"--episodes must be a positive integer, got {episodes}")
+    if profile not in PROFILES:
+        _fail(f"unknown --profile {profile!r}; valid: {', '.join(PROFILES)}")
     _check_seed(seed)
-    run_demo(episodes, seed, console)
+    run_demo(episodes, seed, console, profile)
 
 
 @app.command()

@@ -12,10 +12,11 @@ from cranebench.episodes import ControllerActor, run_episode
 from cranebench.seeding import episode_seed
 
 
-def run_demo(episodes: int, seed: int, console: Console) -> dict:
-    """`episodes` episodes seeded as `cranebench eval scripted --seed SEED` seeds them."""
+def run_demo(episodes: int, seed: int, console: Console, profile: str = "reference") -> dict:
+    """`episodes` episodes of the scripted controller's `profile` (`cranebench.controllers.PROFILES`),
+    seeded as `cranebench eval scripted --seed SEED` seeds them."""
     env = CraneGraspEnv()
-    actor = ControllerActor(ScriptedController(env.model))
+    actor = ControllerActor(ScriptedController(env.model, profile))
     outcomes, times, energies = [], [], []
     for i in range(episodes):
         info = run_episode(env, actor, episode_seed(seed, i))
@@ -25,7 +26,8 @@ def run_demo(episodes: int, seed: int, console: Console) -> dict:
             energies.append(info["energy_q1_q4_J"])
     env.close()
     success = len(times) / episodes
-    table = Table(title=f"Scripted controller, full task (3 m log on the ground), {episodes} episodes, seed {seed}")
+    table = Table(title=f"Scripted controller ({profile} profile), full task (3 m log on the ground), {episodes} "
+                        f"episodes, seed {seed}")
     table.add_column("success rate")
     table.add_column("mean cycle time (s)")
     table.add_column("mean q1-q4 energy (kJ)")

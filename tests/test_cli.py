@@ -185,3 +185,10 @@ def test_a_bad_training_perturbation_is_one_line(tmp_path):
         assert result.exit_code == 2 and message in text and "Traceback" not in result.output, result.output
     assert not (tmp_path / "b").exists()
 
+
+
+def test_demo_profile_is_checked_in_one_line():
+    bad = CliRunner().invoke(app, ["demo", "--profile", "quick", "--episodes", "1"])
+    assert bad.exit_code == 2
+    assert "unknown --profile 'quick'; valid: reference, fast, eco" in bad.output
+    assert "Traceback" not in bad.output
