@@ -17,16 +17,29 @@ import json
 import shutil
 from pathlib import Path
 
-LOGS = ("config.json", "demonstrations.json", "eval_log.csv", "sb3_log.csv", "train_log.csv")
-WEIGHTS = ("model.zip", "vecnormalize.pkl", "checkpoint.json")
+from cranebench.artifacts import (
+    BEST_DIR,
+    CONFIG_FILE,
+    DEMO_FILE,
+    EVAL_FILE,
+    LOG_FILE,
+    META_FILE,
+    MODEL_FILE,
+    NORM_FILE,
+    SB3_LOG_FILE,
+    STATE_FILE,
+)
+
+LOGS = (CONFIG_FILE, DEMO_FILE, EVAL_FILE, SB3_LOG_FILE, LOG_FILE)
+WEIGHTS = (MODEL_FILE, NORM_FILE, STATE_FILE)
 
 
 def ship(name: str, runs: Path, to: Path) -> dict:
     run, dst = runs / name, to / name
-    meta = json.loads((run / "metadata.json").read_text())
+    meta = json.loads((run / META_FILE).read_text())
     if not meta.get("finished"):
         raise SystemExit(f"{run} has not finished (metadata.json says finished: false); resume it first")
-    chosen = json.loads((run / "checkpoint.json").read_text())["best_eval"]
+    chosen = json.loads((run / STATE_FILE).read_text())["best_eval"]
     if dst.exists():
         shutil.rmtree(dst)
     dst.mkdir(parents=True)
@@ -34,7 +47,7 @@ def ship(name: str, runs: Path, to: Path) -> dict:
         if (run / f).exists():
             shutil.copy2(run / f, dst / f)
     for f in WEIGHTS:
-        shutil.copy2(run / "best" / f, dst / f)
+        shutil.copy2(run / BEST_DIR / f, dst / f)
     tie = "lower energy" if meta.get("energy") else "shorter cycle time"
     meta.update({
         "run_steps": meta["steps"], "steps": chosen["steps"],
@@ -43,7 +56,7 @@ def ship(name: str, runs: Path, to: Path) -> dict:
                      f"{chosen['steps']:,} of {meta['steps']:,} steps"),
         "selected_eval": {k: chosen[k] for k in ("success_rate", "mean_cycle_time_s", "mean_energy_J") if k in chosen},
     })
-    (dst / "metadata.json").write_text(json.dumps(meta, indent=2) + "\n")
+    (dst / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     return meta
 
 
