@@ -76,6 +76,10 @@ class TrainConfig:
     energy_scale_J: float = 10_000.0
     energy_exponent: float = 1.0  # success reward / (1 + E / energy_scale_J) ** energy_exponent
     shaping_weight: float = 0.02  # the env's proximity shaping per decision (0: sparse reward only)
+    # Weight of the potential-based grasp shaping (`cranebench.rewards.GraspPotential`; not in the
+    # paper): both claws on the log, then the log lifting. Training envs only; 0: off.
+    grasp_shaping: float = 0.0
+    clip_reward: float = 10.0  # VecNormalize's bound on a normalized reward (SB3's default 10)
     advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
     advance_window: int = 20
     start_lesson: int = 0
@@ -121,6 +125,8 @@ class TrainConfig:
              f"demo_profile must be one of {', '.join(PROFILES)}, got {self.demo_profile!r}"),
             (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
             (self.eval_episodes >= 0, f"eval_episodes must not be negative, got {self.eval_episodes}"),
+            (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
+            (self.clip_reward > 0, f"clip_reward must be positive, got {self.clip_reward}"),
             (self.target_kl >= 0, f"target_kl must be 0 (off) or positive, got {self.target_kl}"),
             (self.value_warmup_rollouts >= 0,
              f"value_warmup_rollouts must not be negative, got {self.value_warmup_rollouts}"),
@@ -161,11 +167,15 @@ class TrainConfig:
                 "lesson_mix_from": self.lesson_mix_from}
 
 
-def _make_env(kwargs: dict, lesson: int, seed: int):
+def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, gamma: float = 1.0):
     def thunk():
         from cranebench.env import CraneGraspEnv
 
         env = CraneGraspEnv(lesson=lesson, **kwargs)
+        if grasp_shaping:
+            from cranebench.rewards import GraspPotential
+
+            env = GraspPotential(env, grasp_shaping, gamma)
         env.reset(seed=seed)
         return env
     return thunk
@@ -174,7 +184,8 @@ def _make_env(kwargs: dict, lesson: int, seed: int):
 def make_vec_env(config: TrainConfig, lesson: int) -> VecEnv:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-    thunks = [_make_env(config.training_env_kwargs(), lesson, config.seed * 1000 + i) for i in range(config.n_envs)]
+    thunks = [_make_env(config.training_env_kwargs(), lesson, config.seed * 1000 + i, config.grasp_shaping, config.gamma)
+              for i in range(config.n_envs)]
     if config.vec_env == "shared" and config.n_envs > 1:
         from cranebench.vec_env import SharedMemoryVecEnv
 
@@ -405,7 +416,7 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
         venv.training = True
         model = PPO.load(run_dir / MODEL_FILE, env=venv, device=config.device)
     else:
-        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=config.gamma)
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=config.gamma, clip_reward=config.clip_reward)
         model = PPO(
             "MlpPolicy", venv, learning_rate=linear_schedule(config.learning_rate),
             n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,

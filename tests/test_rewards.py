@@ -1,0 +1,50 @@
+"""Training-only reward terms: the grasp potential marks contact and lift and cannot be farmed."""
+
+import numpy as np
+import pytest
+
+from cranebench.controllers import ScriptedController
+from cranebench.env import CraneGraspEnv
+from cranebench.rewards import GraspPotential
+
+WEIGHT = 20.0
+
+
+def _scripted_episode(gamma: float, seed: int = 0):
+    env = GraspPotential(CraneGraspEnv(), WEIGHT, gamma)
+    controller = ScriptedController(env.unwrapped.model)
+    obs, _ = env.reset(seed=seed)
+    controller.reset()
+    phi0 = env.potential()
+    phis, shaping = [], []
+    while True:
+        before = env.unwrapped._return  # the env's own return so far: its reward is the difference
+        obs, reward, terminated, truncated, info = env.step(controller.predict(obs))
+        shaping.append(reward - (env.unwrapped._return - before))
+        phis.append(info["grasp_potential"])
+        if terminated or truncated:
+            return phi0, np.array(phis), np.array(shaping), info
+
+
+def test_potential_is_zero_before_contact_and_full_once_the_log_is_lifted():
+    phi0, phis, _, info = _scripted_episode(gamma=0.995)
+    assert info["success"]
+    assert phi0 == 0.0
+    first = int(np.flatnonzero(phis > 0)[0])
+    assert phis[first] == pytest.approx(WEIGHT / 2, abs=0.5)  # both claws on the log, not yet lifted
+    assert phis[:-1].max() == pytest.approx(WEIGHT)  # lifted by the success margin
+    assert phis[-1] == 0.0  # the success ends the potential
+
+
+def test_undiscounted_shaping_of_an_episode_telescopes_to_zero():
+    """With gamma 1 a whole episode's shaping is Phi(end) - Phi(start) = 0: nothing to farm."""
+    _, phis, shaping, info = _scripted_episode(gamma=1.0)
+    assert info["success"] and phis.max() > 0
+    assert shaping.sum() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_bad_weight_or_discount_is_refused():
+    with pytest.raises(ValueError, match="weight"):
+        GraspPotential(CraneGraspEnv(), -1.0, 0.99)
+    with pytest.raises(ValueError, match="gamma"):
+        GraspPotential(CraneGraspEnv(), 1.0, 0.0)
