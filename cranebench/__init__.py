@@ -1,17 +1,11 @@
 """cranebench: sensitivity and robustness benchmarks for learned forestry-crane controllers."""
 
-from importlib.metadata import PackageNotFoundError, version
-
 import gymnasium as gym
 
-try:
-    __version__ = version("cranebench")
-except PackageNotFoundError:  # running from a source tree without installation
-    __version__ = "0.0.0"
+from cranebench.identity import ENV_ID, __version__
 
-# v1 (2026-12): success needs a held grasp with both claws, flow-limited motors, settled starts,
-# ground strikes counted. Results of v0 and v1 differ, and the results store keeps them apart.
-ENV_ID = "cranebench/CraneGrasp-v1"
+__all__ = ["ENV_ID", "__version__", "GYM_ENTRY_POINT", "PRESET_VARIANTS", "variant_id", "evaluate"]
+
 # gymnasium.make takes perturbation specs and reset(options={"perturbations": [...]}) switches them
 # (cranebench.gym_env); the evaluation builds cranebench.env.CraneGraspEnv itself.
 GYM_ENTRY_POINT = "cranebench.gym_env:CraneGraspGymEnv"

@@ -46,7 +46,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import pandas as pd
 
-from cranebench import ENV_ID, __version__
+from cranebench.identity import ENV_ID, __version__
 from cranebench.model import ACTUATORS
 from cranebench.perturbations import Perturbation, parse_spec
 from cranebench.policies import BatchActor, PolicyRef, resolve

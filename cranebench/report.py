@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cranebench import __version__
+from cranebench.identity import __version__
 from cranebench.perturbations import PerturbationError, presets
 from cranebench.stats import (
     holm,

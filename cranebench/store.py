@@ -88,7 +88,7 @@ def _git_state() -> tuple[str | None, bool | None]:
 @functools.cache
 def provenance() -> dict:
     """Where this process's records come from; computed once per process."""
-    from cranebench import __version__
+    from cranebench.identity import __version__
 
     commit, dirty = _git_state()
     return {

@@ -14,7 +14,6 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from cranebench import __version__
 from cranebench.artifacts import (
     BEST_DIR,
     CONFIG_FILE,
@@ -30,6 +29,7 @@ from cranebench.artifacts import (
 )
 from cranebench.controllers import PROFILES
 from cranebench.episodes import ModelActor, run_episode
+from cranebench.identity import __version__
 from cranebench.seeding import checkpoint_seed
 from cranebench.settings import coerce, split_pair
 from cranebench.store import atomic_path, atomic_write_text
