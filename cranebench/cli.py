@@ -79,6 +79,7 @@ def train(
     config_file: Annotated[Optional[Path], typer.Option("--config", help="TOML file of training settings (fields of TrainConfig).")] = None,
     set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override one setting, e.g. --set learning_rate=3e-4. Repeatable.")] = None,
     perturb: Annotated[Optional[list[str]], typer.Option("--perturb", "-p", help="Train under a perturbation, any spec eval --perturb takes (slope, slope:grade=0.25); repeat to compose. Not applied to the checkpoint evaluation.")] = None,
+    randomize: Annotated[Optional[list[str]], typer.Option("--randomize", help="Draw a perturbation parameter per episode, uniformly in a range (domain randomization): KIND.PARAM=LO:HI or KIND:PARAM=LO:HI, e.g. position-noise:radius_m=0:0.16. Repeatable. Not applied to the checkpoint evaluation.")] = None,
     tensorboard: Annotated[Optional[Path], typer.Option(help="Also write SB3's logger (PPO's losses, KL, entropy, explained variance, clip fraction) as TensorBoard events under DIR/NAME; sb3_log.csv in the run folder always has them.")] = None,
 ) -> None:
     """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D)."""
@@ -97,8 +98,8 @@ def train(
     if resume and name is None:
         _fail("--resume needs --name NAME, the run to continue (a folder under --policies-dir); "
               "a resume never defaults to a shipped policy")
-    if resume and perturb:
-        _fail("--resume continues a run under the perturbations it was started with; --perturb applies to a new run")
+    if resume and (perturb or randomize):
+        _fail("--resume continues a run under the perturbations it was started with; --perturb and --randomize apply to a new run")
     run_name = name or ("E" if energy else "A")
     try:
         if resume:
@@ -113,6 +114,8 @@ def train(
                 config = dataclasses.replace(config, tensorboard=str(tensorboard))
             if perturb:
                 config = dataclasses.replace(config, perturb=tuple(perturb))
+            if randomize:
+                config = dataclasses.replace(config, randomize=tuple(randomize))
         config.validate()
         if seeds is not None:
             try:

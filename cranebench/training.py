@@ -108,6 +108,9 @@ class TrainConfig:
     # Perturbations applied to every training env and to the demonstrations' env (not to the
     # checkpoint evaluation, which stays the nominal full task): specs as `cranebench eval --perturb` takes.
     perturb: tuple[str, ...] = ()
+    # Domain randomization (`cranebench.randomization`): parameter ranges drawn per episode in every
+    # training env (not in the checkpoint evaluation), as `cranebench train --randomize` takes them.
+    randomize: tuple[str, ...] = ()
 
     def validate(self) -> None:
         checks = [
@@ -136,6 +139,7 @@ class TrainConfig:
             if not ok:
                 raise ValueError(message)
         self.perturbations()  # a bad spec is one line (PerturbationError, a ValueError) before anything runs
+        self.randomized()
         if self.tensorboard:
             import importlib.util
 
@@ -156,6 +160,16 @@ class TrainConfig:
                 raise PerturbationError(f"--perturb {spec}: {exc}") from None
         return tuple(out)
 
+    def randomized(self) -> tuple:
+        """The `ParamRange`s of `randomize` (checked against the `perturb` base)."""
+        if isinstance(self.randomize, str):
+            raise ValueError(f"randomize must be a list of ranges, got the string {self.randomize!r}")
+        if not self.randomize:
+            return ()
+        from cranebench.randomization import parse_randomize
+
+        return parse_randomize(self.randomize, self.perturb)
+
     def training_env_kwargs(self) -> dict:
         """`env_kwargs` with the perturbations: the training envs' and the demonstrations' env."""
         return {**self.env_kwargs(), "perturbations": self.perturbations()}
@@ -167,11 +181,18 @@ class TrainConfig:
                 "lesson_mix_from": self.lesson_mix_from}
 
 
-def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, gamma: float = 1.0):
+def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, gamma: float = 1.0,
+              randomized: tuple = ()):
     def thunk():
-        from cranebench.env import CraneGraspEnv
+        if randomized:
+            from cranebench.gym_env import CraneGraspGymEnv
+            from cranebench.randomization import DomainRandomization
 
-        env = CraneGraspEnv(lesson=lesson, **kwargs)
+            env = DomainRandomization(CraneGraspGymEnv(lesson=lesson, **kwargs), randomized, kwargs["perturbations"])
+        else:
+            from cranebench.env import CraneGraspEnv
+
+            env = CraneGraspEnv(lesson=lesson, **kwargs)
         if grasp_shaping:
             from cranebench.rewards import GraspPotential
 
@@ -184,8 +205,9 @@ def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, 
 def make_vec_env(config: TrainConfig, lesson: int) -> VecEnv:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-    thunks = [_make_env(config.training_env_kwargs(), lesson, config.seed * 1000 + i, config.grasp_shaping, config.gamma)
-              for i in range(config.n_envs)]
+    randomized = config.randomized()
+    thunks = [_make_env(config.training_env_kwargs(), lesson, config.seed * 1000 + i, config.grasp_shaping, config.gamma,
+                        randomized) for i in range(config.n_envs)]
     if config.vec_env == "shared" and config.n_envs > 1:
         from cranebench.vec_env import SharedMemoryVecEnv
 
@@ -325,7 +347,7 @@ def config_with_overrides(base: TrainConfig, path: Path | None = None, sets: lis
             raise ValueError(f"unknown training setting {key!r}; valid: {', '.join(fields)}")
         default = getattr(base, key)
         try:
-            if key == "perturb":  # specs hold commas: one spec a string, or a list of them
+            if key in ("perturb", "randomize"):  # specs hold commas: one spec a string, or a list of them
                 typed[key] = tuple(str(v) for v in (value if isinstance(value, list) else [value]))
             else:
                 typed[key] = coerce(value, default)
@@ -365,6 +387,7 @@ def saved_config(run_dir: Path) -> TrainConfig:
     raw = json.loads(path.read_text())["config"]
     raw["net_arch"] = tuple(raw["net_arch"])
     raw["perturb"] = tuple(raw.get("perturb", ()))
+    raw["randomize"] = tuple(raw.get("randomize", ()))
     return TrainConfig(**raw)
 
 
@@ -407,7 +430,8 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
                 csv.writer(f).writerow(EVAL_COLUMNS)
     _write_json(run_dir / CONFIG_FILE, {"config": dataclasses.asdict(config), "command": command,
                                         "commands": commands, "version": __version__,
-                                        "perturbations": [p.spec_string() for p in config.perturbations()]})
+                                        "perturbations": [p.spec_string() for p in config.perturbations()],
+                                        "randomized": [f"{p.name}={p.low:g}:{p.high:g}" for p in config.randomized()]})
 
     torch.set_num_threads(1)
     venv = make_vec_env(config, state["lesson"])

@@ -177,10 +177,13 @@ def test_tensorboard_without_tensorboard_installed_is_one_line(tmp_path, monkeyp
 
 
 def test_a_bad_training_perturbation_is_one_line(tmp_path):
-    for spec, message in (("nosuch", "--perturb nosuch: unknown perturbation 'nosuch'"),
-                          ("slope:grade=steep", "slope parameter grade must be a number")):
+    for flag, spec, message in (("--perturb", "nosuch", "--perturb nosuch: unknown perturbation 'nosuch'"),
+                                ("--perturb", "slope:grade=steep", "slope parameter grade must be a number"),
+                                ("--randomize", "dynamic-vehicle:soil_damping_N_s_m=1e3:1e4",
+                                 "recompiles the model and cannot be drawn per episode"),
+                                ("--randomize", "slope:grade=0.2", "the range must be LO:HI")):
         result = runner.invoke(app, ["train", "--name", "b", "--steps", "128", "--policies-dir", str(tmp_path),
-                                     "--perturb", spec])
+                                     flag, spec])
         text = " ".join(result.output.split())
         assert result.exit_code == 2 and message in text and "Traceback" not in result.output, result.output
     assert not (tmp_path / "b").exists()

@@ -184,3 +184,24 @@ def test_training_under_a_perturbation(tmp_path):
     result = runner.invoke(app, ["train", "--resume", "--name", "p", "--steps", "256", "--policies-dir", str(tmp_path)])
     assert result.exit_code == 0, result.output
     assert saved_config(tmp_path / "p").perturb == ("mass",)
+
+
+def test_training_under_domain_randomization(tmp_path):
+    """`--randomize` reaches every training env, over the `--perturb` base, and is saved with the run."""
+    cmd = (f"train --name r --steps 128 --perturb mass --randomize position-noise:radius_m=0:0.16 "
+           f"--randomize slope.grade=0:0.2 --policies-dir {tmp_path}")
+    result = runner.invoke(app, [*cmd.split(), "--envs", "2", "--set", "n_steps=64", "--set", "batch_size=64",
+                                 "--set", "n_epochs=1", "--set", "net_arch=32,32", "--set", "checkpoint_every=128"])
+    assert result.exit_code == 0, result.output
+    recorded = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert recorded["randomized"] == ["position-noise.radius_m=0:0.16", "slope.grade=0:0.2"]
+    from cranebench.training import saved_config
+
+    config = saved_config(tmp_path / "r")
+    venv = make_vec_env(config, lesson=0)
+    venv.reset()
+    kinds = venv.get_attr("perturbations")
+    assert [[p.kind for p in ps] for ps in kinds] == [["mass", "position-noise", "slope"]] * 2
+    grades = [ps[2].grade for ps in kinds]
+    assert all(0 <= g <= 0.2 for g in grades) and grades[0] != grades[1]  # each env draws its own
+    venv.close()
