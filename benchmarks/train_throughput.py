@@ -2,7 +2,10 @@
 
 The trivial env has the same observation and action shapes and costs nothing to step, so PPO on
 it, with the same network, rollout and update settings, is the ceiling for any env on this
-machine. Target (training issue): at least 2,500 agent steps/s.
+machine. Target (training issue): at least 2,500 agent steps/s. For the in-process run it also
+times the vec env's step and reset inside the training itself (the same trajectory), and prints
+what that split allows on 2 cores at best: 2 / (env time + learner time) per agent step, the rate
+of a perfect overlap of env and learner over both cores.
 
     python benchmarks/train_throughput.py [--steps 81920] [--envs 8] [--vec-env dummy batched shared subproc]
 """
@@ -72,14 +75,50 @@ def ceiling(config: TrainConfig, steps: int) -> float:
     return _steady(clock.rows)
 
 
-def ours(config: TrainConfig) -> float:
+def ours(config: TrainConfig) -> tuple[float, float]:
+    """Steady agent steps/s of `cranebench train`, and the share of its wall time spent inside the
+    vec env's step and reset (the env's work, timed on the run's own trajectory)."""
     import csv
 
-    with tempfile.TemporaryDirectory() as tmp:
-        run = train(config, policies_dir=tmp)
-        with open(run / "train_log.csv") as f:
-            rows = [(int(r["steps"]), float(r["wall_time_s"])) for r in csv.DictReader(f)]
-    return _steady(rows)
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    import cranebench.training as training
+
+    class Timed(VecEnvWrapper):
+        def __init__(self, venv):
+            super().__init__(venv)
+            self.seconds = 0.0
+
+        def reset(self):
+            t = time.perf_counter()
+            out = self.venv.reset()
+            self.seconds += time.perf_counter() - t
+            return out
+
+        def step_wait(self):
+            t = time.perf_counter()
+            out = self.venv.step_wait()
+            self.seconds += time.perf_counter() - t
+            return out
+
+    timed = []
+    make = training.make_vec_env
+
+    def make_timed(config, lesson):
+        timed.append(Timed(make(config, lesson)))
+        return timed[-1]
+
+    training.make_vec_env = make_timed
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            run = train(config, policies_dir=tmp)
+            total = time.perf_counter() - t0
+            with open(run / "train_log.csv") as f:
+                rows = [(int(r["steps"]), float(r["wall_time_s"])) for r in csv.DictReader(f)]
+    finally:
+        training.make_vec_env = make
+    return _steady(rows), timed[0].seconds / total
 
 
 def main() -> None:
@@ -96,9 +135,15 @@ def main() -> None:
     for vec in args.vec_env:
         from dataclasses import replace
 
-        rate = ours(replace(base, vec_env=vec))
+        rate, env_share = ours(replace(base, vec_env=vec))
         print(f"cranebench train, {vec:8s} vec env:    {rate:8.0f} agent steps/s  "
               f"({rate / top:.2f} x ceiling; target >= 2,500 steps/s)")
+        if vec == "dummy":  # one process: the env's and the learner's times add up
+            t_env, t_learn = env_share / rate, (1.0 - env_share) / rate
+            print(f"  env step and reset: {env_share:.0%} of the wall time, {t_env * 1e6:.0f} us per agent step; "
+                  f"learner and the rest: {t_learn * 1e6:.0f} us")
+            print(f"  bound on 2 cores with perfect overlap, 2 / (env + learner): {2.0 / (t_env + t_learn):8.0f} agent steps/s; "
+                  f"with the env on 2 cores and no learner at all: {2.0 / t_env:8.0f}")
 
 
 if __name__ == "__main__":
