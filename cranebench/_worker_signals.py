@@ -1,4 +1,4 @@
-"""Preloaded by the evaluation's forkserver (`cranebench.evaluation._run_local`) before it forks
+"""Preloaded by the evaluation's forkserver (`cranebench.workers.WorkerPool`) before it forks
 any worker: the workers then ignore SIGINT from their first instant.
 
 Ctrl-C reaches the whole foreground process group; the driver alone handles it and stops the

@@ -182,13 +182,15 @@ def eval_(
             conditions = [tuple(specs) + (f"{name}:{param}={v}",) for v in values]
             for c in conditions:
                 parse_spec(c[-1])
-        for cond in conditions:
-            config = EvalConfig(policy=policy, perturb=cond, episodes=episodes, seed=seed, workers=workers,
-                                batch=batch, trajectories=trajectories, results_dir=str(results),
-                                backend=backend, address=address)
+        configs = [EvalConfig(policy=policy, perturb=cond, episodes=episodes, seed=seed, workers=workers,
+                              batch=batch, trajectories=trajectories, results_dir=str(results),
+                              backend=backend, address=address) for cond in conditions]
+        for config in configs:
             config.validate()
-            frame = _run_eval(config)
-            _print_summary(config, frame)
+        if len(configs) == 1:
+            _print_summary(configs[0], _run_eval(configs[0]))
+        else:  # a sweep: its points as one stream through one pool of workers
+            _run_evals(configs)
     except (PerturbationError, PolicyError, EvaluationError) as exc:
         _fail(str(exc))
     except KeyboardInterrupt:
@@ -201,7 +203,7 @@ def _run_eval(config):
 
     from cranebench.evaluation import run_evaluation
 
-    label = " + ".join([*config.perturb, *([config.design.key] if config.design is not None else [])]) or "nominal"
+    label = _label(config)
     with Progress(TextColumn(f"[bold]{config.policy}[/] {label}"), BarColumn(),
                   TextColumn("{task.completed}/{task.total} episodes"),
                   TextColumn("success {task.fields[rate]:.1%}"), TextColumn("{task.fields[eps]:.1f} ep/s"),
@@ -216,6 +218,42 @@ def _run_eval(config):
                        eps=new / elapsed if elapsed > 0 else 0.0)
 
         return run_evaluation(config, progress=update, command=_command_line())
+
+
+def _label(config) -> str:
+    return " + ".join([*config.perturb, *([config.design.key] if config.design is not None else [])]) or "nominal"
+
+
+def _run_evals(configs):
+    """Several evaluations as one stream (`run_evaluations`) through one warm pool of workers: a
+    progress bar for each running evaluation, and its summary as soon as it (and those before it)
+    finished."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from cranebench.evaluation import run_evaluations, worker_pool
+
+    with Progress(TextColumn("{task.description}"), BarColumn(),
+                  TextColumn("{task.completed}/{task.total} episodes"),
+                  TextColumn("success {task.fields[rate]:.1%}"), TextColumn("{task.fields[eps]:.1f} ep/s"),
+                  TimeRemainingColumn(), console=err, transient=False) as bar:
+        tasks: dict[int, int] = {}
+        first: dict[int, int] = {}
+
+        def update(i, done, total, successes, elapsed):
+            if i not in tasks:
+                tasks[i] = bar.add_task(f"[bold]{escape(configs[i].policy)}[/] {escape(_label(configs[i]))}",
+                                        total=total, rate=0.0, eps=0.0)
+                first[i] = done
+            bar.update(tasks[i], completed=done, rate=successes / done if done else 0.0,
+                       eps=(done - first[i]) / elapsed if elapsed > 0 else 0.0)
+
+        def finished(i, frame):
+            if i in tasks:
+                bar.remove_task(tasks.pop(i))
+            _print_summary(configs[i], frame)
+
+        with worker_pool(max(c.workers for c in configs)):
+            return run_evaluations(configs, progress=update, on_result=finished, command=_command_line())
 
 
 def _print_summary(config, frame) -> None:
@@ -329,14 +367,17 @@ def worst_case(
             err.print(f"{done}/{total} candidates: worst so far {int(worst['successes'])}/{int(worst['episodes'])} "
                       f"successes", highlight=False, soft_wrap=True)
 
-        table, result = run_search(config, budget, run=lambda c: run_evaluation(c, command=_command_line()),
-                                   on_generation=report)
-        confirmed = None
-        if confirm:
-            check = EvalConfig(policy=policy, perturb=tuple(result["worst"]["perturb"]), episodes=confirm, seed=seed + 1,
-                               workers=workers, batch=batch, trajectories=0, results_dir=str(results),
-                               backend=backend, address=address)
-            confirmed = _run_eval(check)
+        from cranebench.evaluation import worker_pool
+
+        with worker_pool(workers):  # the generations, one after another, in the same warm workers
+            table, result = run_search(config, budget, run=lambda c: run_evaluation(c, command=_command_line()),
+                                       on_generation=report)
+            confirmed = None
+            if confirm:
+                check = EvalConfig(policy=policy, perturb=tuple(result["worst"]["perturb"]), episodes=confirm,
+                                   seed=seed + 1, workers=workers, batch=batch, trajectories=0,
+                                   results_dir=str(results), backend=backend, address=address)
+                confirmed = _run_eval(check)
     except (PerturbationError, PolicyError, EvaluationError) as exc:
         _fail(str(exc))
     except KeyboardInterrupt:
@@ -530,12 +571,12 @@ def suite(
         for sweep in SUITE_SWEEPS if sweep_episodes else ():
             name, param, values = parse_sweep(sweep)
             cells += [((f"{name}:{param}={v}",), sweep_episodes) for v in values]
-        for policy in policies:
-            for perturb, n in cells:
-                config = EvalConfig(policy=policy, perturb=perturb, episodes=n, seed=seed, workers=workers,
-                                    results_dir=str(results), backend=backend, address=address)
-                frame = _run_eval(config)
-                _print_summary(config, frame)
+        # Condition by condition, every policy in turn (the nominal ones first, as retention needs):
+        # one stream through one pool of workers that load each policy once and reuse a
+        # condition's envs from one policy to the next.
+        _run_evals([EvalConfig(policy=policy, perturb=perturb, episodes=n, seed=seed, workers=workers,
+                               results_dir=str(results), backend=backend, address=address)
+                    for perturb, n in cells for policy in policies])
         written = build_report(results, out, policies_dir=policies_dir)
     except (PerturbationError, PolicyError, EvaluationError, ReportError) as exc:
         _fail(str(exc))
@@ -647,7 +688,10 @@ def probe(
             err.print(f"{ch.name} {ch.offset_label(level)}: {cell['successes']}/{cell['episodes']} "
                       f"({lo:.0%}-{hi:.0%})", highlight=False, soft_wrap=True, markup=False)
 
-        result = run_probe(policy, chans, levels, make_config, _run_eval, on_cell)
+        from cranebench.evaluation import worker_pool
+
+        with worker_pool(workers):  # the cells, one after another, in the same warm workers
+            result = run_probe(policy, chans, levels, make_config, _run_eval, on_cell)
         result["command"] = _command_line()
         png, js = write(result, out or Path(f"probe-{ref.name}.png"))
     except (PerturbationError, PolicyError, EvaluationError, ProbeError) as exc:

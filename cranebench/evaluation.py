@@ -25,6 +25,11 @@ columns, and the manifest holds the design under `design`. A worst-case search
 
 Episode i is seeded from (seed, i) alone, so a rerun, a resume or another worker count sees the
 same log placements and start states, and nominal and perturbed runs pair up episode by episode.
+
+The local backend runs episodes in worker processes (`cranebench.workers`): a pool of its own for
+one evaluation, or the warm pool of a `worker_pool(workers)` block for a sequence of them, whose
+workers load each policy once. `run_evaluations` runs several evaluations as one stream, a batch
+slot freed by one evaluation's last episodes taking the next one's first. Neither changes a record.
 """
 
 from __future__ import annotations
@@ -32,25 +37,18 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import multiprocessing as mp
 import os
-import queue
-import signal
-import sys
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import numpy as np
 import pandas as pd
 
 from cranebench.identity import ENV_ID, __version__
-from cranebench.model import ACTUATORS
 from cranebench.perturbations import Perturbation, parse_spec
-from cranebench.policies import BatchActor, PolicyRef, resolve
-from cranebench.seeding import episode_seed
+from cranebench.policies import PolicyRef, resolve
+from cranebench.seeding import episode_seed  # noqa: F401  (the seeds' source, as callers import it from here)
 from cranebench.stats import (
     MCNEMAR,
     MEAN_T,
@@ -62,8 +60,6 @@ from cranebench.stats import (
     wilson_interval,
 )
 from cranebench.store import (
-    SEQUENCE_TIMES_S,
-    EpisodeTrace,
     atomic_write_text,
     condition_key,
     provenance,
@@ -72,9 +68,18 @@ from cranebench.store import (
     write_episodes,
     write_trace,
 )
+from cranebench.workers import (  # noqa: F401  (TRACE_COLUMNS, worker_pool: this module's face too)
+    TRACE_COLUMNS,
+    Cell,
+    Job,
+    PoolError,
+    WorkerPool,
+    active_pool,
+    run_cells,
+    worker_pool,
+)
 
 RESULTS_DIR = Path("results")
-ACTUATOR_NAMES = ACTUATORS  # record columns name the motors as the model does
 RAY_INSTALL = "pip install 'cranebench[ray]'"
 
 
@@ -144,232 +149,47 @@ def run_dir(config: EvalConfig, ref: PolicyRef, perturbations: Sequence[Perturba
     return Path(config.results_dir) / ref.name / condition_name(config, perturbations) / f"seed{config.seed}"
 
 
-# -- worker ----------------------------------------------------------------------------------
-def _record(info: dict, env, episode: int, seed: int, start_pose: tuple[float, ...]) -> dict:
-    d = env.data
-    q = [float(d.joint(a).qpos[0]) for a in ACTUATOR_NAMES]
-    rec = {
-        "episode": episode, "seed": seed, "success": bool(info["success"]),
-        "termination": info["termination"], "cycle_time_s": float(info["cycle_time_s"]),
-        "energy_q1_q4_J": float(info["energy_q1_q4_J"]),
-        "log_x_m": start_pose[0], "log_y_m": start_pose[1], "log_yaw_rad": start_pose[2],
-    }
-    for name, e in zip(ACTUATOR_NAMES, info["energy_J"]):
-        rec[f"energy_{name}_J"] = float(e)
-    for name, e in zip(ACTUATOR_NAMES, info["energy_total_J"]):
-        rec[f"energy_total_{name}_J"] = float(e)
-    for name, v in zip(ACTUATOR_NAMES, q):
-        rec[f"end_{name}"] = v
-    grasp_q = info.get("grasp_q")
-    for k, name in enumerate(ACTUATOR_NAMES):  # the posture at grasp initiation (nan: no grasp)
-        rec[f"grasp_{name}"] = float(grasp_q[k]) if grasp_q is not None else float("nan")
-    rec["ground_strikes"] = int(info["ground_strikes"])
-    rec["max_strike_impulse_N_s"] = float(info["max_strike_impulse_N_s"])
-    for key in ("vehicle_roll_amplitude_deg", "vehicle_pitch_amplitude_deg"):
-        if key in info:
-            rec[key] = float(info[key])
-    for key, v in env.perturbation_values.items():
-        rec[f"p_{key}"] = float(v)
-    return rec
-
-
-def _driver_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
-
-
-TRACE_COLUMNS = ["t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s"]
-
-
+# -- running episodes ------------------------------------------------------------------------
 def simulate(config: EvalConfig, ref: PolicyRef, episodes: list[int], emit: Callable[[dict, Any], None],
              alive: Callable[[], bool] = lambda: True) -> None:
-    """Run `episodes` with `config.batch` envs in lockstep, one batched policy call per step.
+    """Run `episodes` in this process with `config.batch` envs in lockstep, one batched policy call
+    per step (`cranebench.workers.Lockstep`).
 
     Calls `emit(record, trace)` as each episode finishes; `trace` is the episode's
     `cranebench.store.EpisodeTrace` (boom tip at every step, scene states at the sequence times)
     for episodes below `config.trajectories`, else None. Stops early when `alive()` turns false.
     """
-    from cranebench.env import ACTION_REPEAT, TIME_STEP_S, CraneGraspEnv
-    from cranebench.scene import state as scene_state
-
-    period_s = TIME_STEP_S * ACTION_REPEAT
-
-    perturbations = tuple(p for spec in config.perturb for p in parse_spec(spec))
-    design = config.design
-    actor = BatchActor(ref)
-    n = min(config.batch, len(episodes))
-    # Under a design each episode gets an env of its own parameters, built when it starts.
-    envs = [None if design is not None else
-            CraneGraspEnv(perturbations=perturbations, n_stack=ref.n_stack, record_trace=True) for _ in range(n)]
-    todo = list(episodes)[::-1]
-    slots: dict[int, dict] = {}
-
-    def start(slot: int) -> None:
-        if not todo:
-            return
-        ep = todo.pop()
-        # Under a design, its own seed index (a search repeats the same seeds for each candidate).
-        seed = episode_seed(config.seed, ep if design is None else design.seed_index(ep))
-        if design is not None:
-            if envs[slot] is not None:
-                envs[slot].close()
-            envs[slot] = CraneGraspEnv(perturbations=design.perturbations(perturbations, ep), n_stack=ref.n_stack,
-                                       record_trace=True)
-        obs, _ = envs[slot].reset(seed=seed)
-        actor.reset(slot, seed)
-        d = envs[slot].data
-        quat = d.body("log").xquat
-        yaw = float(2 * math.atan2(quat[3], quat[0]))
-        keep_trace = ep < config.trajectories
-        slots[slot] = {"episode": ep, "seed": seed, "obs": obs, "trace": [], "keep_trace": keep_trace,
-                       "pose": (float(d.body("log").xpos[0]), float(d.body("log").xpos[1]), yaw),
-                       # the scene at the first decision at or after each sequence time (the report's Fig. 6)
-                       "want": list(SEQUENCE_TIMES_S) if keep_trace else [], "t": 0.0, "frames": []}
-        snapshot(slots[slot], envs[slot])
-
-    def snapshot(state: dict, env) -> None:
-        while state["want"] and state["t"] >= state["want"][0] - 1e-9:
-            state["frames"].append((state["want"].pop(0), scene_state(env.data)))
-
-    for s in range(n):
-        start(s)
-    while slots:
-        if not alive():
-            return
-        active = sorted(slots)
-        actions = actor.act(active, np.stack([slots[s]["obs"] for s in active]))
-        for s, a in zip(active, actions):
-            state = slots[s]
-            o, _, term, trunc, info = envs[s].step(a)
-            state["obs"] = o
-            keep_trace = state["keep_trace"]
-            if keep_trace:
-                state["trace"].append(info["trace"])
-                state["t"] += period_s
-                if not (term or trunc):
-                    snapshot(state, envs[s])
-                elif state["want"]:  # ended before the last time: its last state, at its own time
-                    state["frames"].append((state["t"], scene_state(envs[s].data)))
-            if term or trunc:
-                trace = None
-                if keep_trace:
-                    trace = EpisodeTrace(
-                        pd.DataFrame(np.concatenate(state["trace"]), columns=TRACE_COLUMNS),
-                        {"times_s": [t for t, _ in state["frames"]], "states": [f for _, f in state["frames"]],
-                         "log_length_m": float(envs[s].physics.log_length_m)})
-                record = _record(info, envs[s], state["episode"], state["seed"], state["pose"])
-                if design is not None:
-                    record.update(design.values(state["episode"]))
-                emit(record, trace)
-                del slots[s]
-                start(s)
-
-
-def _worker(config: EvalConfig, ref: PolicyRef, episodes: list[int], out: mp.Queue, traj_dir: str,
-            driver_pid: int) -> None:
-    """A local worker process: puts each finished record on `out`.
-
-    Exits on its own if the driver process is gone (killed), so no orphan keeps computing. Ignores
-    SIGINT (Ctrl-C reaches the whole process group): the driver handles it and stops the workers.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    def emit(record, trace):
-        if trace is not None:
-            write_trace(Path(traj_dir), record["episode"], trace)
-        out.put(("record", record))
-
-    try:
-        simulate(config, ref, episodes, emit, alive=lambda: _driver_alive(driver_pid))
-        out.put(("done", None))
-    except Exception as exc:  # reported to the parent, which stops cleanly
-        out.put(("error", f"{type(exc).__name__}: {exc}"))
+    run_cells([(Cell.of(config, ref), episodes)], lambda cell, record, trace: emit(record, trace), alive)
 
 
 def _chunk(config: EvalConfig, ref: PolicyRef, episodes: list[int]) -> list[tuple[dict, pd.DataFrame | None]]:
-    """A Ray task: a chunk of episodes, returned whole (the driver writes them)."""
+    """A Ray task: a chunk of episodes, returned whole (the driver writes them). A Ray worker
+    process keeps the policy it loaded for its next tasks (`cranebench.workers.actor_for`)."""
     out = []
     simulate(config, ref, episodes, lambda record, trace: out.append((record, trace)))
     return out
 
 
 # -- driver ----------------------------------------------------------------------------------
-@contextmanager
-def _starting_workers():
-    """While workers start: Ctrl-C is held back, and the user's `__main__` is not imported.
-
-    SIGINT is blocked in the driver (delivered when the workers are up), so the forkserver that
-    the first start execs inherits it blocked, and so do the workers it forks: Ctrl-C, which
-    reaches the whole process group, interrupts the driver alone, which stops the workers, and no
-    helper prints a traceback of an interrupted import. The forkserver and the workers need
-    nothing from `__main__` (their target and arguments are cranebench's), and a script that calls
-    `cranebench.evaluate(...)` without an `if __name__ == "__main__":` guard would otherwise run
-    again in each of them, and fail there.
-    """
-    main = sys.modules.get("__main__")
-    saved = {k: main.__dict__[k] for k in ("__file__", "__spec__") if k in main.__dict__} if main else {}
-    if main is not None:
-        main.__dict__.pop("__file__", None)
-        main.__spec__ = None
-    held: list[int] = []  # a Ctrl-C that arrives meanwhile: raised once every started worker is known
-    try:
-        previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
-    except ValueError:  # not the main thread: no Python handler to defer
-        previous = None
-    blocked = hasattr(signal, "pthread_sigmask")
-    if blocked:
-        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        if main is not None:
-            main.__dict__.pop("__spec__", None)
-            main.__dict__.update(saved)
-        if blocked:
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a blocked Ctrl-C is handled (held) here
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
-    if held:
-        raise KeyboardInterrupt
-
-
 def _run_local(config: EvalConfig, ref: PolicyRef, todo: list[int], traj_dir: Path, keep) -> None:
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["cranebench._worker_signals"])  # workers ignore SIGINT from the start
-    results: mp.Queue = ctx.Queue()
-    n_workers = min(config.workers, len(todo))
-    shares = [todo[w::n_workers] for w in range(n_workers)]
-    procs = [ctx.Process(target=_worker, args=(config, ref, share, results, str(traj_dir), os.getpid()), daemon=True)
-             for share in shares]
-    running = len(procs)
+    """One evaluation's episodes in worker processes: the active pool's (`worker_pool`), or a pool
+    of its own."""
+    _run_local_cells([Job(Cell.of(config, ref, traj_dir), todo)], lambda j, record: keep(record))
+
+
+def _run_local_cells(jobs: list[Job], keep: Callable[[int, dict], None],
+                     started: Callable[[int], None] | None = None) -> None:
+    """Several evaluations' episodes in one stream through the workers (`WorkerPool.run`)."""
+    workers = max(job.cell.config.workers for job in jobs)
+    pool = active_pool(workers)
     try:
-        with _starting_workers():
-            for p in procs:
-                p.start()
-        while running:
-            try:
-                kind, payload = results.get(timeout=1.0)
-            except queue.Empty:
-                if not any(p.is_alive() for p in procs):
-                    raise EvaluationError("an evaluation worker died; finished episodes are kept, "
-                                          "rerun the same command to continue") from None
-                continue
-            if kind == "record":
-                keep(payload)
-            elif kind == "done":
-                running -= 1
-            else:
-                raise EvaluationError(f"evaluation worker failed: {payload}")
-    finally:
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-        for p in procs:
-            if p.pid is not None:  # started
-                p.join()
+        if pool is not None:
+            pool.run(jobs, keep, started)
+        else:
+            with WorkerPool(workers) as own:
+                own.run(jobs, keep, started)
+    except PoolError as exc:
+        raise EvaluationError(str(exc)) from None
 
 
 def ray_init(address: str | None) -> None:
@@ -422,118 +242,237 @@ def _read_records(path: Path) -> list[dict]:
     return records
 
 
+class _Run:
+    """One evaluation on the driver's side: its store folder checked and its manifest written
+    (when built), its records kept as they come (`keep`), its files written (`finish`)."""
+
+    def __init__(self, config: EvalConfig, command: str | None = None,
+                 progress: Callable[[int, int, int, float], None] | None = None, ref: PolicyRef | None = None):
+        config.validate()
+        self.config, self.progress = config, progress
+        self.ref = ref = ref or resolve(config.policy)
+        self.perturbations = perturbations = tuple(p for spec in config.perturb for p in parse_spec(spec))
+        self.out_dir = out_dir = run_dir(config, ref, perturbations)
+        self.manifest = manifest = {
+            "policy": config.policy, "policy_name": ref.name, "policy_kind": ref.kind,
+            "policy_sha256": ref.sha256, "perturbations": [{"kind": p.kind, **p.params()} for p in perturbations],
+            "condition": condition_name(config, perturbations), "seed": config.seed, "version": __version__,
+            "env_id": ENV_ID, "provenance": provenance(),
+        }
+        if config.design is not None:
+            manifest["design"] = config.design.describe()
+        manifest_path = out_dir / "manifest.json"
+        self.summary_path = summary_path = out_dir / "summary.json"
+        stored_episodes = 0
+        old: dict = {}
+        if manifest_path.exists():
+            old = json.loads(manifest_path.read_text())
+            for key in ("env_id", "policy_sha256", "perturbations", "seed"):
+                if old.get(key) != manifest[key]:
+                    raise EvaluationError(f"{out_dir} holds results with a different {key} "
+                                          f"({old.get(key)!r}); delete it or pass another --results directory")
+            if config.design is not None:
+                stored = {k: old.get("design", {}).get(k) for k in config.design.identity()}
+                if stored != config.design.identity():
+                    raise EvaluationError(f"{out_dir} holds a design with different settings; delete it or pass "
+                                          "another --results directory")
+            difference = provenance_mismatch(old.get("provenance"), manifest["provenance"])
+            if difference:
+                raise EvaluationError(f"{out_dir} holds results with a different {difference}; "
+                                      "delete it or pass another --results directory")
+            if summary_path.exists():
+                stored_episodes = int(json.loads(summary_path.read_text()).get("episodes", 0))
+        self.stored_episodes = stored_episodes
+
+        self.log_path = out_dir / "episodes.jsonl"
+        self.records = records = _read_records(self.log_path)
+        if config.design is not None:
+            difference = config.design.mismatch(records)
+            if difference:
+                raise EvaluationError(f"{out_dir} holds records that are not this design's ({difference}); "
+                                      "delete it or pass another --results directory")
+        done = {r["episode"] for r in records}
+        # A smaller request than the store holds is answered from the store: nothing is rewritten.
+        self.from_store = from_store = config.episodes < stored_episodes or any(e >= config.episodes for e in done)
+        self.todo = [i for i in range(config.episodes) if i not in done]
+        self.remaining = len(self.todo)
+        if self.todo or not from_store:
+            (out_dir / "trajectories").mkdir(parents=True, exist_ok=True)
+        if not from_store:
+            manifest["config"] = asdict(config) if config.design is None else {
+                **asdict(dataclasses.replace(config, design=None)), "design": config.design.key}
+            manifest["command"] = command
+            # A resume keeps what the manifest recorded of earlier runs: their commands and, where it
+            # differed (another commit, say), their provenance.
+            manifest["commands"] = [*old.get("commands", [old["command"]] if "command" in old else []), command]
+            earlier = list(old.get("earlier_provenance", []))
+            if old.get("provenance") and old["provenance"] != manifest["provenance"] and old["provenance"] not in earlier:
+                earlier.append(old["provenance"])
+            if earlier:
+                manifest["earlier_provenance"] = earlier
+            atomic_write_text(manifest_path, json.dumps(manifest, indent=2) + "\n")
+        self.successes = sum(r["success"] for r in records if r["episode"] < config.episodes)
+        self.finished = sum(1 for r in records if r["episode"] < config.episodes)
+        self.t0: float | None = None
+        self._log = None
+
+    @property
+    def traj_dir(self) -> Path:
+        return self.out_dir / "trajectories"
+
+    def begin(self) -> None:
+        """The clock starts and the progress callback hears of the records already held."""
+        if self.t0 is None:
+            self.t0 = time.time()
+            if self.progress:
+                self.progress(self.finished, self.config.episodes, self.successes, 0.0)
+
+    def open(self) -> None:
+        """Rewrite the log without any torn last line, then append to it (`keep`)."""
+        atomic_write_text(self.log_path, "".join(json.dumps(r) + "\n" for r in self.records))
+        self._log = open(self.log_path, "a")
+
+    def keep(self, record: dict) -> None:
+        log = self._log
+        log.write(json.dumps(record) + "\n")
+        log.flush()
+        os.fsync(log.fileno())
+        self.records.append(record)
+        self.finished += 1
+        self.remaining -= 1
+        self.successes += record["success"]
+        if self.progress:
+            self.progress(self.finished, self.config.episodes, self.successes, time.time() - self.t0)
+
+    def close(self) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def finish(self) -> pd.DataFrame:
+        """The records as a frame, with the summary; episodes.parquet and summary.json written
+        (unless answered from the store)."""
+        config, ref, manifest = self.config, self.ref, self.manifest
+        self.begin()
+        self.close()
+        records = self.records
+        frame = pd.DataFrame([r for r in records if r["episode"] < config.episodes]).sort_values("episode")
+        frame = with_store_columns(frame.reset_index(drop=True), ref.name, manifest["condition"], config.seed, ENV_ID)
+        summary = summarize(frame)
+        nominal = Path(config.results_dir) / ref.name / "nominal" / f"seed{config.seed}" / "episodes.parquet"
+        # Not for a design or a search: each episode has parameters of its own, and a search repeats
+        # its seeds, so episodes do not pair with the nominal run's one to one.
+        if self.perturbations and config.design is None and nominal.exists():
+            summary.update(retention(frame, pd.read_parquet(nominal)))
+            summary["intervals"].update(retention_interval())
+        if not self.from_store:
+            write_episodes(frame, self.out_dir / "episodes.parquet", {
+                key: manifest[key] for key in ("policy", "policy_name", "policy_sha256", "condition", "perturbations",
+                                               "seed", "env_id", "version", "provenance", "design") if key in manifest})
+            atomic_write_text(self.summary_path, json.dumps(summary, indent=2) + "\n")
+        frame.attrs["summary"] = summary
+        frame.attrs["dir"] = str(self.out_dir)
+        frame.attrs["from_store"] = self.from_store  # answered from a larger stored evaluation, nothing written
+        frame.attrs["stored_episodes"] = max(self.stored_episodes, len({r["episode"] for r in records}))
+        if config.design is not None:
+            frame.attrs["design_n"] = config.design.n
+        return frame
+
+
 def run_evaluation(config: EvalConfig, progress: Callable[[int, int, int, float], None] | None = None,
                    command: str | None = None) -> pd.DataFrame:
     """Run (or finish) an evaluation and return its per-episode records, sorted by episode.
 
     `progress`, if given, is called as progress(done, total, successes, elapsed_s) after each
-    finished episode.
+    finished episode. Inside `worker_pool(config.workers)` the pool's warm workers run it.
     """
-    config.validate()
-    ref = resolve(config.policy)
-    perturbations = tuple(p for spec in config.perturb for p in parse_spec(spec))
-    out_dir = run_dir(config, ref, perturbations)
-    manifest = {
-        "policy": config.policy, "policy_name": ref.name, "policy_kind": ref.kind,
-        "policy_sha256": ref.sha256, "perturbations": [{"kind": p.kind, **p.params()} for p in perturbations],
-        "condition": condition_name(config, perturbations), "seed": config.seed, "version": __version__,
-        "env_id": ENV_ID, "provenance": provenance(),
-    }
-    if config.design is not None:
-        manifest["design"] = config.design.describe()
-    manifest_path = out_dir / "manifest.json"
-    summary_path = out_dir / "summary.json"
-    stored_episodes = 0
-    old: dict = {}
-    if manifest_path.exists():
-        old = json.loads(manifest_path.read_text())
-        for key in ("env_id", "policy_sha256", "perturbations", "seed"):
-            if old.get(key) != manifest[key]:
-                raise EvaluationError(f"{out_dir} holds results with a different {key} "
-                                      f"({old.get(key)!r}); delete it or pass another --results directory")
-        if config.design is not None:
-            stored = {k: old.get("design", {}).get(k) for k in config.design.identity()}
-            if stored != config.design.identity():
-                raise EvaluationError(f"{out_dir} holds a design with different settings; delete it or pass another "
-                                      "--results directory")
-        difference = provenance_mismatch(old.get("provenance"), manifest["provenance"])
-        if difference:
-            raise EvaluationError(f"{out_dir} holds results with a different {difference}; "
-                                  "delete it or pass another --results directory")
-        if summary_path.exists():
-            stored_episodes = int(json.loads(summary_path.read_text()).get("episodes", 0))
+    run = _Run(config, command, progress)
+    run.begin()
+    if run.todo:
+        try:
+            run.open()
+            runner = _run_ray if config.backend == "ray" else _run_local
+            runner(config, run.ref, run.todo, run.traj_dir, run.keep)
+        finally:
+            run.close()
+    return run.finish()
 
-    log_path = out_dir / "episodes.jsonl"
-    records = _read_records(log_path)
-    if config.design is not None:
-        difference = config.design.mismatch(records)
-        if difference:
-            raise EvaluationError(f"{out_dir} holds records that are not this design's ({difference}); "
-                                  "delete it or pass another --results directory")
-    done = {r["episode"] for r in records}
-    # A smaller request than the store holds is answered from the store: nothing is rewritten.
-    from_store = config.episodes < stored_episodes or any(e >= config.episodes for e in done)
-    todo = [i for i in range(config.episodes) if i not in done]
-    if todo or not from_store:
-        (out_dir / "trajectories").mkdir(parents=True, exist_ok=True)
-    if not from_store:
-        manifest["config"] = asdict(config) if config.design is None else {
-            **asdict(dataclasses.replace(config, design=None)), "design": config.design.key}
-        manifest["command"] = command
-        # A resume keeps what the manifest recorded of earlier runs: their commands and, where it
-        # differed (another commit, say), their provenance.
-        manifest["commands"] = [*old.get("commands", [old["command"]] if "command" in old else []), command]
-        earlier = list(old.get("earlier_provenance", []))
-        if old.get("provenance") and old["provenance"] != manifest["provenance"] and old["provenance"] not in earlier:
-            earlier.append(old["provenance"])
-        if earlier:
-            manifest["earlier_provenance"] = earlier
-        atomic_write_text(manifest_path, json.dumps(manifest, indent=2) + "\n")
-    successes = sum(r["success"] for r in records if r["episode"] < config.episodes)
-    finished = sum(1 for r in records if r["episode"] < config.episodes)
-    t0 = time.time()
-    if progress:
-        progress(finished, config.episodes, successes, 0.0)
 
-    if todo:
-        # Rewrite the log without any torn last line before appending to it.
-        atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in records))
-        with open(log_path, "a") as log:
-            def keep(record: dict) -> None:
-                nonlocal finished, successes
-                log.write(json.dumps(record) + "\n")
-                log.flush()
-                os.fsync(log.fileno())
-                records.append(record)
-                finished += 1
-                successes += record["success"]
-                if progress:
-                    progress(finished, config.episodes, successes, time.time() - t0)
+def run_evaluations(configs: Sequence[EvalConfig],
+                    progress: Callable[[int, int, int, int, float], None] | None = None,
+                    on_result: Callable[[int, pd.DataFrame], None] | None = None,
+                    command: str | None = None) -> list[pd.DataFrame]:
+    """Run (or finish) several evaluations as one stream and return each one's records, in order.
 
-            run = _run_ray if config.backend == "ray" else _run_local
-            run(config, ref, todo, out_dir / "trajectories", keep)
+    The local backend runs them through one pool of workers (the active `worker_pool` of
+    max(workers), or one of its own): a worker's batch slot that a cell's last episodes free takes
+    the next cell's first, so the batches stay full from the first episode to the last. Each
+    evaluation is written, and `on_result(i, frame)` called, as soon as it and those before it are
+    done. `progress(i, done, total, successes, elapsed_s)` as for `run_evaluation`, from the time
+    evaluation i's first episode is handed out. Evaluations that share a store folder run one
+    after the other (the later one then sees the earlier one's records); the Ray backend runs
+    the evaluations one at a time. Records are those of `run_evaluation` of each config alone.
+    """
+    configs = list(configs)
+    refs: dict[str, PolicyRef] = {}
+    for config in configs:
+        config.validate()
+        if config.policy not in refs:
+            refs[config.policy] = resolve(config.policy)
+    # Evaluations of one store folder go to successive waves; a wave's evaluations run together.
+    wave_of: list[int] = []
+    last: dict[Path, int] = {}
+    for config in configs:
+        folder = run_dir(config, refs[config.policy], tuple(p for spec in config.perturb for p in parse_spec(spec)))
+        wave_of.append(last.get(folder, -1) + 1)
+        last[folder] = wave_of[-1]
+    frames: list[pd.DataFrame | None] = [None] * len(configs)
+    for wave in range(max(wave_of, default=-1) + 1):
+        members = [i for i, w in enumerate(wave_of) if w == wave]
+        _run_wave(configs, members, refs, frames, progress, on_result, command)
+    return frames
 
-    frame = pd.DataFrame([r for r in records if r["episode"] < config.episodes]).sort_values("episode")
-    frame = with_store_columns(frame.reset_index(drop=True), ref.name, manifest["condition"], config.seed, ENV_ID)
-    summary = summarize(frame)
-    nominal = Path(config.results_dir) / ref.name / "nominal" / f"seed{config.seed}" / "episodes.parquet"
-    # Not for a design or a search: each episode has parameters of its own, and a search repeats
-    # its seeds, so episodes do not pair with the nominal run's one to one.
-    if perturbations and config.design is None and nominal.exists():
-        summary.update(retention(frame, pd.read_parquet(nominal)))
-        summary["intervals"].update(retention_interval())
-    if not from_store:
-        write_episodes(frame, out_dir / "episodes.parquet", {
-            key: manifest[key] for key in ("policy", "policy_name", "policy_sha256", "condition", "perturbations",
-                                           "seed", "env_id", "version", "provenance", "design") if key in manifest})
-        atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
-    frame.attrs["summary"] = summary
-    frame.attrs["dir"] = str(out_dir)
-    frame.attrs["from_store"] = from_store  # answered from a larger stored evaluation, nothing written
-    frame.attrs["stored_episodes"] = max(stored_episodes, len({r["episode"] for r in records}))
-    if config.design is not None:
-        frame.attrs["design_n"] = config.design.n
-    return frame
+
+def _run_wave(configs: list[EvalConfig], members: list[int], refs: dict, frames: list, progress, on_result,
+              command) -> None:
+    runs = {i: _Run(configs[i], command, None if progress is None else (lambda *args, i=i: progress(i, *args)),
+                    refs[configs[i].policy]) for i in members}
+    written = 0  # members finished, in order
+
+    def finish_ready() -> None:
+        nonlocal written
+        while written < len(members) and runs[members[written]].remaining == 0:
+            i = members[written]
+            frames[i] = runs[i].finish()
+            written += 1
+            if on_result:
+                on_result(i, frames[i])
+
+    busy = [i for i in members if runs[i].todo]
+    try:
+        for i in busy:
+            runs[i].open()
+        finish_ready()
+        local = all(configs[i].backend == "local" for i in busy)
+        if local and len(busy) > 1:
+            def keep(j: int, record: dict) -> None:
+                runs[busy[j]].keep(record)
+                if runs[busy[j]].remaining == 0:
+                    finish_ready()
+
+            jobs = [Job(Cell.of(configs[i], runs[i].ref, runs[i].traj_dir), runs[i].todo) for i in busy]
+            _run_local_cells(jobs, keep, started=lambda j: runs[busy[j]].begin())
+        else:
+            for i in busy:
+                run = runs[i]
+                run.begin()
+                runner = _run_ray if configs[i].backend == "ray" else _run_local
+                runner(configs[i], run.ref, run.todo, run.traj_dir, run.keep)
+                finish_ready()
+        finish_ready()
+    finally:
+        for run in runs.values():
+            run.close()
 
 
 def evaluate(policy: str, perturb: str | tuple[str, ...] | list[str] = (), episodes: int = 1000, seed: int = 0,

@@ -130,6 +130,61 @@ def shipped_policy(path: Path | str, root: Path | None = None) -> bool:
     return out.returncode != 0 or bool(out.stdout.strip())
 
 
+# Every policy forward of an SB3 policy covers this many rows, the last chunk zero-padded: torch
+# picks its matrix kernels by the row count (here a 1-row forward differs from an 8-row one in the
+# last bits of the actions, and so in the episode), so a fixed count makes each env's actions
+# the same whatever else its call holds: records do not depend on --batch, the worker count or
+# which episodes share a call.
+POLICY_ROWS = 8
+
+
+class _NoOptimizer:
+    """Stands in for the policy's optimizer when it is loaded to act: nothing is trained."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+
+def _zero_schedule(_progress: float) -> float:
+    return 0.0
+
+
+def _load_sb3_policy(path: Path):
+    """The policy network of a saved PPO model, for acting: the weights of `PPO.load`'s, without
+    building the algorithm, its optimizer (whose first construction imports torch's compiler,
+    about 2 s) or the orthogonal initialisation the weights then overwrite (about 1.8 s of QR
+    decompositions on a worker's first load). None where the archive is not a plain
+    `ActorCriticPolicy`'s; the caller then falls back to `PPO.load`."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    data, params, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
+    cls = data.get("policy_class") if data else None
+    if not (isinstance(cls, type) and issubclass(cls, ActorCriticPolicy)) or not params or "policy" not in params:
+        return None
+    kwargs = dict(data.get("policy_kwargs") or {})
+    kwargs.pop("device", None)
+    net_arch = kwargs.get("net_arch")
+    if net_arch and isinstance(net_arch, list) and isinstance(net_arch[0], dict):  # SB3's old format
+        kwargs["net_arch"] = net_arch[0]
+    kwargs.update(ortho_init=False, optimizer_class=_NoOptimizer, optimizer_kwargs={})
+    policy = cls(data["observation_space"], data["action_space"], _zero_schedule,
+                 use_sde=bool(data.get("use_sde", False)), **kwargs)
+    policy.load_state_dict(params["policy"])  # strict: every weight the archive holds, no other
+    policy.set_training_mode(False)
+    return policy
+
+
+class _LoadedModel:
+    """What `BatchActor.model` offers of an SB3 model: its `policy` and `predict`."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def predict(self, observation, deterministic: bool = False):
+        return self.policy.predict(observation, deterministic=deterministic)
+
+
 class BatchActor:
     """Acts for a batch of env slots: `reset(slot, episode_seed)` then `act(slots, obs) -> actions`."""
 
@@ -138,13 +193,22 @@ class BatchActor:
         self._ctrl: dict[int, object] = {}
         if ref.kind == "sb3":
             import torch
-            from stable_baselines3 import PPO
 
             torch.set_num_threads(1)
             try:
-                self.model = PPO.load(ref.model_path, device="cpu")
+                try:
+                    policy = _load_sb3_policy(ref.model_path)
+                except Exception:  # not loadable this way: PPO.load's own checks and messages
+                    policy = None
+                if policy is None:
+                    from stable_baselines3 import PPO
+
+                    policy = PPO.load(ref.model_path, device="cpu").policy
+                    policy.set_training_mode(False)
             except Exception as exc:  # SB3 raises many kinds on a damaged archive
                 raise PolicyError(f"cannot load policy {ref.model_path}: {type(exc).__name__}: {exc}") from None
+            self.model = _LoadedModel(policy)
+            self._forward = self._mean_action if _plain_gaussian(policy) else self._predict
             self.norm = None
             if ref.norm_path is not None:
                 try:
@@ -176,7 +240,44 @@ class BatchActor:
 
     def act(self, slots: list[int], obs: np.ndarray) -> np.ndarray:
         if self.ref.kind == "sb3":
-            x = self.norm.normalize_obs(obs) if self.norm is not None else obs
-            actions, _ = self.model.predict(x, deterministic=True)  # one batched forward
-            return np.asarray(actions, dtype=np.float64)
+            x = self.norm.normalize_obs(obs) if self.norm is not None else obs  # row by row
+            n = len(x)
+            out = []
+            for start in range(0, n, POLICY_ROWS):  # forwards of POLICY_ROWS rows (see there)
+                rows = x[start:start + POLICY_ROWS]
+                if len(rows) < POLICY_ROWS:
+                    rows = np.concatenate([rows, np.zeros((POLICY_ROWS - len(rows), *rows.shape[1:]), rows.dtype)])
+                out.append(self._forward(rows)[:min(POLICY_ROWS, n - start)])
+            return np.asarray(np.concatenate(out), dtype=np.float64)
         return np.stack([self._ctrl[s].predict(o) for s, o in zip(slots, obs)])
+
+    def _predict(self, x: np.ndarray) -> np.ndarray:
+        actions, _ = self.model.policy.predict(x, deterministic=True)
+        return actions
+
+    def _mean_action(self, x: np.ndarray) -> np.ndarray:
+        """`policy.predict(x, deterministic=True)` of a plain Gaussian policy, bit for bit, without
+        its per-call overhead (checks, mode switches, building the distribution): the mean action,
+        clipped to the action space."""
+        import torch
+        from stable_baselines3.common.policies import BaseModel
+
+        policy = self.model.policy
+        with torch.no_grad():
+            features = BaseModel.extract_features(policy, torch.as_tensor(x), policy.pi_features_extractor)
+            mean = policy.action_net(policy.mlp_extractor.forward_actor(features))
+        space = policy.action_space
+        return np.clip(mean.numpy().reshape((-1, *space.shape)), space.low, space.high)
+
+
+def _plain_gaussian(policy) -> bool:
+    """Whether `policy`'s deterministic action is its action net's output, clipped (PPO's default:
+    a diagonal Gaussian, no squashing, no state-dependent exploration, a Box action space)."""
+    from gymnasium import spaces
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    return (type(policy).get_distribution is ActorCriticPolicy.get_distribution
+            and type(policy)._predict is ActorCriticPolicy._predict
+            and isinstance(policy.action_dist, DiagGaussianDistribution) and not policy.squash_output
+            and not getattr(policy, "use_sde", False) and isinstance(policy.action_space, spaces.Box))
