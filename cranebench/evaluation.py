@@ -482,6 +482,8 @@ def evaluate(policy: str, perturb: str | tuple[str, ...] | list[str] = (), episo
 
     The notebook face of `cranebench eval`: same store, same resumption, same records.
     `frame.attrs["summary"]` holds the summary and `frame.attrs["dir"]` the results folder.
+    Several calls inside `with worker_pool(workers):` share its warm workers, which load each
+    policy once; `run_evaluations` runs a list of configs as one stream.
     """
     specs = (perturb,) if isinstance(perturb, str) else tuple(perturb)
     return run_evaluation(EvalConfig(policy=policy, perturb=specs, episodes=episodes, seed=seed, workers=workers,
