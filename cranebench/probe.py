@@ -135,21 +135,35 @@ def probe(policy: str, chans: tuple[Channel, ...], levels: tuple[float, ...], ma
     bar), `on_cell(channel, level, cell)` is told of each finished cell.
     """
     nominal = run(make_config(()))
-    nom = _cell(nominal, nominal)
-    done: dict[str, dict] = {}
-    rows = []
+    done: dict[str, pd.DataFrame] = {}
+    cells: dict[tuple[str, float], pd.DataFrame] = {}
     for ch in chans:
         for level in levels:
             spec = ch.spec(level)
             if spec not in done:
-                done[spec] = _cell(run(make_config((spec,))), nominal)
-            cell = done[spec]
-            rows.append({"channel": ch.name, "level": level, "offset": _round(level * ch.unit),
-                         "offset_label": ch.offset_label(level), "spec": spec, **cell})
+                done[spec] = run(make_config((spec,)))
+            cells[(ch.name, level)] = done[spec]
             if on_cell:
-                on_cell(ch, level, cell)
-    return {"policy": policy, "nominal": nom, "levels": list(levels),
-            "channels": [{"name": c.name, "unit": c.unit, "unit_label": c.unit_label} for c in chans],
+                on_cell(ch, level, _cell(done[spec], nominal))
+    return probe_result(policy, {c.name: c for c in chans}, cells, nominal)
+
+
+def probe_result(policy: str, chans: dict[str, Channel], cells: dict[tuple[str, float], pd.DataFrame],
+                 nominal: pd.DataFrame) -> dict:
+    """The result `probe` returns, from stored records: `cells` maps (channel name, level) to a
+    cell's records, `nominal` holds the nominal cell's; channels in the order of `channels()`."""
+    names = [n for n in chans if any(c == n for c, _ in cells)]
+    levels = sorted({level for _, level in cells})
+    rows = []
+    for name in names:
+        ch = chans[name]
+        for level in levels:
+            if (name, level) in cells:
+                rows.append({"channel": name, "level": level, "offset": _round(level * ch.unit),
+                             "offset_label": ch.offset_label(level), "spec": ch.spec(level),
+                             **_cell(cells[(name, level)], nominal)})
+    return {"policy": policy, "nominal": _cell(nominal, nominal), "levels": levels,
+            "channels": [{"name": n, "unit": chans[n].unit, "unit_label": chans[n].unit_label} for n in names],
             "cells": rows, "ranking": ranking(rows),
             "intervals": {"success_ci95": WILSON, "drop_ci95": "Tango score interval of the paired difference "
                           "(nominal minus probed success, episodes paired by seed)"}}
@@ -193,13 +207,15 @@ def heat_map(result: dict, out: Path) -> None:
     nominal = result["nominal"]["success_rate"]
     for i, ch in enumerate(chans):
         for j, level in enumerate(columns):
-            grid[i, j] = nominal if level == 0 else cells[(ch["name"], level)]["success_rate"]
+            cell = cells.get((ch["name"], level))
+            grid[i, j] = nominal if level == 0 else (cell["success_rate"] if cell else np.nan)  # nan: not probed
     fig, ax = plt.subplots(figsize=(max(5.5, 2.5 + 0.75 * len(columns)), 1.6 + 0.32 * len(chans)))
     image = ax.imshow(grid, cmap="RdYlGn", vmin=0.0, vmax=1.0, aspect="auto")
     for i in range(len(chans)):
         for j in range(len(columns)):
-            ax.text(j, i, f"{grid[i, j]:.0%}", ha="center", va="center", fontsize=7,
-                    color="black" if 0.2 < grid[i, j] < 0.85 else "white")
+            if np.isfinite(grid[i, j]):
+                ax.text(j, i, f"{grid[i, j]:.0%}", ha="center", va="center", fontsize=7,
+                        color="black" if 0.2 < grid[i, j] < 0.85 else "white")
     ax.set_xticks(range(len(columns)), [f"{v:+g}" if v else "0\n(nominal)" for v in columns])
     ax.set_yticks(range(len(chans)), [f"{c['name']} ({c['unit_label']})" for c in chans], fontsize=8)
     n = result["nominal"]["episodes"]

@@ -988,6 +988,52 @@ def fig_sensitivity_scatter(e: Evaluation, analysis: dict, path: Path) -> bool:
     return _finish(fig, path)
 
 
+PROBE_TOP = 6  # inputs listed per policy in the probe section
+
+
+def is_probe_cell(e: Evaluation) -> bool:
+    """An input probe's cell: one `observation-offset` alone (`cranebench probe`'s offsets on a
+    column; the log-height probe preset too). The log-yaw probe is orientation noise, which is also
+    a paper condition, so it stays in the sensitivity table as well."""
+    perts = e.manifest.get("perturbations") or []
+    return "design" not in e.manifest and len(perts) == 1 and perts[0].get("kind") == "observation-offset"
+
+
+def probe_grids(probes: list[Evaluation], evals: list[Evaluation]) -> list[dict]:
+    """Per policy with probe cells, the result `cranebench.probe.probe` would return, rebuilt from
+    the store: its cells on the probe's channels (orientation-noise sign cells as log_yaw), paired
+    with its nominal cell of the same seed. Policies without a nominal cell of that seed are left out."""
+    from cranebench.probe import channels, probe_result
+
+    chans = {c.name: c for c in channels()}
+    out = []
+    for policy in sorted({e.policy for e in probes}):
+        mine = [e for e in probes if e.policy == policy]
+        seed = min(e.seed for e in mine)
+        nominal = next((e for e in evals if e.policy == policy and e.condition == "nominal" and e.seed == seed), None)
+        if nominal is None:
+            continue
+        cells: dict[tuple[str, float], pd.DataFrame] = {}
+        for e in mine:
+            if e.seed != seed:
+                continue
+            p = e.manifest["perturbations"][0]
+            ch = chans.get(str(p.get("columns")))
+            if ch is not None:
+                cells[(ch.name, round(float(p["offset"]) / ch.unit, 6))] = e.records
+        levels = {abs(level) for _, level in cells}
+        for e in evals:  # the log-yaw probe's cells, at the offsets probed on the other channels
+            p = e.manifest.get("perturbations") or [{}]
+            if (e.policy == policy and e.seed == seed and len(p) == 1 and p[0].get("kind") == "orientation-noise"
+                    and p[0].get("mode") == "sign" and "design" not in e.manifest):
+                level = round(float(p[0]["yaw_deg"]) / chans["log_yaw"].unit, 6)
+                if level in levels:
+                    cells[("log_yaw", level)] = cells[("log_yaw", -level)] = e.records
+        if cells:
+            out.append(probe_result(policy, chans, cells, nominal.records))
+    return out
+
+
 def fig_sequence(frames: dict, path: Path) -> bool:
     """The grasp sequence an evaluation stored (`cranebench.store.read_frames`: the scene's state at
     the sequence times), drawn with the model alone: no env, no policy."""
@@ -1036,6 +1082,8 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
     if fmt not in FORMATS:
         raise ReportError(f"format must be md, pdf, html, both (md and pdf) or all (md, pdf and html), got {fmt!r}")
     evals = load_store(results)
+    probes = [e for e in evals if is_probe_cell(e)]  # shown in their own section, not as conditions
+    evals = [e for e in evals if not is_probe_cell(e)] or probes
     reference_recipe = (recipe_of(reference) or (reference,))[0]  # before `reference` falls back to a policy
     out, policies_dir = Path(out), Path(policies_dir)
     figs = out / "figures"
@@ -1255,7 +1303,35 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
                "chosen on the episodes that measure it, so its success is biased low; confirm it on fresh seeds "
                "(`cranebench worst-case ... --confirm N`, or `cranebench eval` with the perturbations in "
                "worst_case.json and another --seed).", ""]
-    md += ["## 10. Reproducibility", "", _table(["package", "version"], _versions()), ""]
+    md += ["## 10. Input probes", ""]
+    probe_results = probe_grids(probes, evals)
+    if not probe_results:
+        md += ["No input probes in the store (`cranebench probe POLICY --results DIR`: success under a fixed "
+               "offset on one observation channel at a time).", ""]
+    for k, result in enumerate(probe_results, start=1):
+        name = f"probe_{k}.png"
+        from cranebench.probe import heat_map
+
+        heat_map(result, figs / name)
+        nom = result["nominal"]
+        figure(10, name, f"{result['policy']}: success under a fixed offset on one input",
+               f"{result['policy']}: success under a fixed offset on one observation channel at a time (rows; one "
+               "level is the channel's unit in brackets, about 1 cm of the tool's travel), "
+               f"{nom['episodes']} episodes a cell paired by seed with the nominal run (column 0: nominal, "
+               f"{nom['successes']}/{nom['episodes']}). The offset reaches that column alone; the derived "
+               "tip-to-grasp-point and yaw-error features stay true, except for log_yaw (orientation noise).")
+        rows = []
+        for row in result["ranking"][:PROBE_TOP]:
+            w = row["worst"]
+            rows.append([row["channel"], w["offset_label"], f"{w['successes']}/{w['episodes']}",
+                         _ci(*w["success_ci95"]), f"{100 * w['drop']:+.1f} pts ({100 * w['drop_ci95'][0]:+.1f} to "
+                         f"{100 * w['drop_ci95'][1]:+.1f})", f"{100 * row['mean_drop']:+.1f} pts"])
+        md += [f"Table {next(tables)}. {result['policy']}: the {min(PROBE_TOP, len(rows))} inputs whose offset costs "
+               "the most success (drop: nominal minus probed success, paired by seed, Tango score 95% interval; "
+               "mean drop over the probed offsets).", "",
+               _table(["channel", "worst offset", "successes", "success (95% CI)", "drop (95% CI)", "mean drop"], rows),
+               ""]
+    md += ["## 11. Reproducibility", "", _table(["package", "version"], _versions()), ""]
     rows = [[e.policy, e.label, e.seed, len(e.records), e.manifest.get("policy_sha256", "")[:12] or "-",
              f"`{e.manifest.get('command') or '-'}`"] for e in sorted(evals, key=lambda e: (e.policy, e.label))]
     md += [_table(["policy", "condition", "seed", "episodes", "policy sha256", "command"], rows), ""]

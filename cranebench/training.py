@@ -88,6 +88,11 @@ class TrainConfig:
     lesson_mix: float = 0.0
     lesson_mix_from: int = 0  # the first lesson that rehearsal draws from
     target_kl: float = 0.0  # stop a PPO update's epochs early past this KL divergence (0: never)
+    # Generalized state-dependent exploration (gSDE, Raffin et al. 2021; SB3's `use_sde`): noise
+    # that stays the same for `sde_sample_freq` decisions (-1: a whole rollout), so that it survives
+    # the servos' 1/30-per-step rate limit, which averages white noise on target speeds away.
+    use_sde: bool = False
+    sde_sample_freq: int = -1
     # Demonstration-initialized runs (`cranebench.demonstrations`; not in the paper):
     init: str = "none"  # "none": random weights; "scripted": behaviour-clone the scripted controller first
     demo_profile: str = "reference"  # the scripted profile that demonstrates (`cranebench.controllers.PROFILES`)
@@ -447,6 +452,7 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
             gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
             ent_coef=config.ent_coef, seed=config.seed, device=config.device, verbose=0,
             target_kl=config.target_kl or None, tensorboard_log=config.tensorboard or None,
+            use_sde=config.use_sde, sde_sample_freq=config.sde_sample_freq,
             policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU,
                            "log_std_init": config.log_std_init},
         )

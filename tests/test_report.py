@@ -482,3 +482,21 @@ def test_sweep_curves_gather_one_parameter_and_keep_episode_counts(store):
     assert param_label("position-noise", "radius_m") == "position-noise radius_m (m)"
     assert param_label("dynamic-vehicle", "soil_damping_N_s_m") == "dynamic-vehicle soil_damping_N_s_m (N s/m)"
     assert param_label("mass", "scale") == "mass scale (factor)"
+
+
+def test_input_probes_get_their_own_section_and_stay_out_of_the_condition_tables(tmp_path):
+    """A probe's cells (one observation offset each) are drawn as a heat map and ranked in section
+    10, from the store alone; the sensitivity table keeps the real conditions only."""
+    cue = "cranebench.probe:LogHeightCue"
+    res = CliRunner().invoke(app, ["probe", cue, "--channels", "dq5,log_z", "--offsets=-2,2", "--episodes", "4",
+                                   "--workers", "1", "--results", str(tmp_path / "r"), "--out", str(tmp_path / "p.png")])
+    assert res.exit_code == 0, res.output
+    build_report(tmp_path / "r", tmp_path / "out", fmt="md", policies_dir=tmp_path / "nopolicies")
+    md = (tmp_path / "out" / "report.md").read_text()
+    probes = md[md.index("## 10. Input probes"):md.index("## 11. Reproducibility")]
+    assert (tmp_path / "out" / "figures" / "probe_1.png").stat().st_size > 10_000
+    rows = [line for line in probes.splitlines() if line.startswith("| log_z") or line.startswith("| dq5")]
+    assert rows[0].startswith("| log_z") and "| 0/4 |" in rows[0]  # the cue: the raw height is what it reads
+    assert rows[1].startswith("| dq5") and "| 4/4 |" in rows[1] and "+0.0 pts" in rows[1]
+    sensitivity = md[md.index("## 2. Sensitivity"):md.index("## 3.")]
+    assert "observation-offset" not in sensitivity
