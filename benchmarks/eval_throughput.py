@@ -13,8 +13,9 @@ REV` the same measurement runs on the package as it was at git revision REV (its
 and `perturbations/`, extracted with `git archive`), interleaved with the current one, so both
 see the same machine load; the records of the two are compared episode by episode.
 `--suite-episodes M` adds a suite-like sequence at the largest worker count: the policy under
-the 7 paper presets, M episodes each, as one `run_evaluations` stream through one warm pool (now)
-against one `run_evaluation` per preset (the baseline, or now with `--no-stream`).
+the 7 paper presets, M episodes each, as one `run_evaluations` stream through one warm pool (now),
+against one `run_evaluation` per preset in that warm pool (now), and against one `run_evaluation`
+per preset whose workers start for each (the baseline).
 `--env-episodes K` measures the env alone: the policy's own actions on episodes 0..K-1,
 recorded first, then replayed in one process (K is small: recording runs one env).
 
@@ -158,7 +159,7 @@ def env_only(policy: str, episodes: int) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--episodes", type=int, default=1000, help="episodes of the single evaluation (0: none)")
     parser.add_argument("--policy", default=str(ROOT / "policies" / "A-seed1"))
     parser.add_argument("--workers", default="1,2", help="worker counts, comma-separated")
     parser.add_argument("--batch", type=int, default=8)
@@ -193,7 +194,7 @@ def main() -> None:
 
         results: dict = {}
         for r in range(args.repeat):
-            for w in workers:
+            for w in workers if args.episodes else ():
                 names = list(trees) if r % 2 == 0 else list(trees)[::-1]  # alternate who goes first
                 for name in names:
                     out = run(name, f"{args.episodes} episodes, {w} worker(s)", episodes=args.episodes, workers=w,
@@ -202,17 +203,17 @@ def main() -> None:
             if args.suite_episodes:
                 w = max(workers)
                 conditions = [() if p == "nominal" else (p,) for p in PRESETS]
-                variants = [(name, name == "now" and not args.no_stream) for name in trees]
-                if len(trees) == 1 and not args.no_stream:
-                    variants = [("now", False), ("now", True)]
+                # The baseline one evaluation at a time (its workers start for each), now one at a
+                # time in a warm pool, now one stream.
+                variants = [(name, False) for name in trees] + ([] if args.no_stream else [("now", True)])
                 for name, stream in (variants if r % 2 == 0 else variants[::-1]):
-                    label = (f"7 presets x {args.suite_episodes} episodes, {w} worker(s), "
-                             f"{'one stream' if stream else 'one evaluation at a time'}")
-                    out = run(name, label, episodes=args.suite_episodes, workers=w, conditions=conditions,
-                              stream=stream, batch=args.batch)
+                    how = "one stream" if stream else "one evaluation at a time" + (", warm pool" if name == "now" else "")
+                    out = run(name, f"7 presets x {args.suite_episodes} episodes, {w} worker(s), {how}",
+                              episodes=args.suite_episodes, workers=w, conditions=conditions, stream=stream,
+                              batch=args.batch)
                     results.setdefault((name, "suite", stream), []).append(out)
         print()
-        for w in workers:
+        for w in workers if args.episodes else ():
             now = results[("now", w)]
             print(f"now, {w} worker(s): 1,000 episodes in {1000 * min(o['wall_s'] for o in now) / args.episodes:.0f} s "
                   f"(best of {len(now)}, scaled from {args.episodes})")
@@ -223,20 +224,21 @@ def main() -> None:
                     eq, total = same_records(base[0]["dirs"], now[0]["dirs"])
                     print(f"  {name} / now, wall time: {', '.join(f'{x:.2f}' for x in ratios)}; "
                           f"records equal field by field: {eq}/{total}")
-        if len(workers) > 1:
+        if args.episodes and len(workers) > 1:
             lo, hi = min(workers), max(workers)
             ratios = [a["wall_s"] / b["wall_s"] for a, b in zip(results[("now", lo)], results[("now", hi)])]
             print(f"now, speed-up {hi} workers / {lo}: {', '.join(f'{x:.2f}' for x in ratios)}")
         if args.suite_episodes:
-            keys = [key for key in results if key[1] == "suite"]
-            stream = [key for key in keys if key[2]]
-            other = [key for key in keys if not key[2]]
-            if stream and other:
-                a, b = results[other[0]], results[stream[0]]
-                ratios = [x["wall_s"] / y["wall_s"] for x, y in zip(a, b)]
-                eq, total = same_records(a[0]["dirs"], b[0]["dirs"])
-                print(f"suite-like: {other[0][0]} one at a time / now one stream, wall time: "
-                      f"{', '.join(f'{x:.2f}' for x in ratios)}; records equal field by field: {eq}/{total}")
+            reference = ("now", "suite", True) if ("now", "suite", True) in results else ("now", "suite", False)
+            for key in results:
+                if key[1] == "suite" and key != reference:
+                    a, b = results[key], results[reference]
+                    ratios = [x["wall_s"] / y["wall_s"] for x, y in zip(a, b)]
+                    eq, total = same_records(a[0]["dirs"], b[0]["dirs"])
+                    what = "one at a time" + (", warm pool" if key[0] == "now" else "")
+                    print(f"suite-like: {key[0]} {what} / now {'one stream' if reference[2] else 'one at a time'}, "
+                          f"wall time: {', '.join(f'{x:.2f}' for x in ratios)}; records equal field by field: "
+                          f"{eq}/{total}")
     if args.env_episodes:
         steps_s, per_ep = env_only(policy, args.env_episodes)
         print(f"env-only, 1 process, the policy's actions on episodes 0..{args.env_episodes - 1} replayed: "

@@ -333,6 +333,8 @@ class _Run:
         self._log = open(self.log_path, "a")
 
     def keep(self, record: dict) -> None:
+        if self._log is None:  # opened with the first record: a stream holds few logs open at a time
+            self.open()
         log = self._log
         log.write(json.dumps(record) + "\n")
         log.flush()
@@ -450,8 +452,6 @@ def _run_wave(configs: list[EvalConfig], members: list[int], refs: dict, frames:
 
     busy = [i for i in members if runs[i].todo]
     try:
-        for i in busy:
-            runs[i].open()
         finish_ready()
         local = all(configs[i].backend == "local" for i in busy)
         if local and len(busy) > 1:

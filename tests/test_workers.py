@@ -135,3 +135,24 @@ def test_a_dying_worker_stops_the_evaluation_and_a_rerun_finishes_it(tmp_path):
         frame = run_evaluation(config)  # the pool starts new workers
         assert pool.started == 4
     assert list(frame["episode"]) == list(range(24))
+
+
+def test_a_stream_resumes_each_evaluation_without_rerunning(tmp_path):
+    import json
+
+    configs = _configs(tmp_path, episodes=4, conditions=CONDITIONS[:2])
+    first = run_evaluations(configs)
+    for frame in first:  # as a kill would leave them: two records each, the second cut short, no tables
+        out = Path(frame.attrs["dir"])
+        kept = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()[:2]]
+        for r in kept:
+            r["cycle_time_s"] = -1.0  # a rerun that recomputed them would overwrite the mark
+        (out / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in kept) + '{"episode": 3, "succ')
+        (out / "episodes.parquet").unlink()
+        (out / "summary.json").unlink()
+    again = run_evaluations(configs)
+    for a, b in zip(first, again):
+        assert list(b["episode"]) == [0, 1, 2, 3] and (b["cycle_time_s"] == -1.0).sum() == 2
+        marked = b["cycle_time_s"] == -1.0
+        pd.testing.assert_frame_equal(a[~marked], b[~marked])
+        assert len(pd.read_parquet(Path(b.attrs["dir"]) / "episodes.parquet")) == 4
