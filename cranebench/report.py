@@ -49,7 +49,7 @@ PAPER_RETENTION = {
 }
 # The paper's policy each of ours is compared with: a policy `<recipe>-seed<k>` is its recipe's;
 # the energy recipe E (`cranebench train --energy`) with the paper's D, its best energy policy.
-PAPER_COUNTERPART = {"E": "D"}
+PAPER_COUNTERPART = {"E": "D", "AR": "A"}  # AR: recipe A trained under domain randomization
 # The paper's order of conditions (sec. IV-B); anything else follows, sorted by name and value.
 PAPER_ORDER = ("nominal", "dynamic-vehicle", "slope", "position-noise-1r", "position-noise-2r",
                "orientation-noise", "mass")
