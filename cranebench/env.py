@@ -61,6 +61,7 @@ ENCLOSE_MIN_COS = 0.5  # log axis within 60 deg of the claws' closing plane norm
 SHAPING_LENGTHS_M = (2.0, 0.3)  # a wide pull toward the log and a sharp peak at the grasp point
 ORIENT_TOL_RAD = np.radians(45.0)
 LIMIT_TOL = 0.005  # rad or m from a range limit counts as at the limit (q4 in the shaping)
+_FLOAT64 = np.dtype(np.float64)
 
 
 class CraneGraspEnv(gym.Env):
@@ -194,8 +195,11 @@ class CraneGraspEnv(gym.Env):
         self._act_hooks = [p for p in self.perturbations if hasattr(p, "act")]
         self._deliver_hooks = [p for p in self.perturbations if hasattr(p, "deliver")]
         self._hold_steps = int(round(GRASP_HOLD_S / TIME_STEP_S))
+        self._ones, self._minus_ones = np.ones(len(ACTUATORS)), -np.ones(len(ACTUATORS))
         self._q4_dof = int(physics.act_dofs[3])
         self._q4_lo, self._q4_hi = physics.joint_range[3]
+        self._q4_qpos, self._q6_qpos = int(physics.joint_qpos[3]), int(physics.joint_qpos[5])
+        self._q4_inside = (float(self._q4_lo + LIMIT_TOL), float(self._q4_hi - LIMIT_TOL))  # the shaping's q4 range
         self.lesson = None
         self.set_lesson(lesson)
         self._episode_lesson = self.current_lesson
@@ -326,18 +330,20 @@ class CraneGraspEnv(gym.Env):
 
     def step(self, action):
         physics = self.physics
-        action = np.asarray(action, dtype=np.float64)
+        if action.__class__ is not np.ndarray or action.dtype is not _FLOAT64:
+            action = np.asarray(action, dtype=np.float64)
         for p in self._act_hooks:  # what the machine executes: delayed or noisy commands
             action = p.act(self, action, self._perturb_rng)
-        target = np.clip(action, -1.0, 1.0) * physics.speed_limit
+        target = np.minimum(np.maximum(action, self._minus_ones), self._ones) * physics.speed_limit  # np.clip(action, -1, 1)
         reason = ""
         trace = [] if self.record_trace else None
+        time_step, check = physics.time_step, self._check
         for _ in range(ACTION_REPEAT):
-            physics.time_step(target)
+            time_step(target)
             self._time_steps += 1
             if trace is not None:
                 trace.append(self._tip_state())
-            reason = self._check()
+            reason = check()
             if reason:
                 break
         if not reason and self._time_steps >= MAX_TIME_STEPS:
@@ -374,7 +380,10 @@ class CraneGraspEnv(gym.Env):
 
     def _tip_state(self) -> np.ndarray:
         """(t, x, y, z, vx, vy, vz) of the boom tip, world frame."""
-        return np.concatenate([[self.cycle_time_s], self.physics.tip_state()])
+        state = np.empty(7)
+        state[0] = self._time_steps * TIME_STEP_S
+        self.physics.tip_state(state[1:])
+        return state
 
     # -- task logic ----------------------------------------------------------------------------
     def _check(self) -> str:
@@ -384,20 +393,22 @@ class CraneGraspEnv(gym.Env):
             return "unstable"
         if physics.vehicle_free:
             self._track_vehicle()
-        impulse = 0.0
-        flags, pair = physics.contacts()
+        flags = physics.contact_flags()
         if flags & BUNK:
             return "bunk_collision"
         if flags & BOTH_CLAWS == BOTH_CLAWS and self._work_grasp is None:
             self._work_grasp = physics.work.copy()
             self._q_grasp = physics.data.actuator_length.take(physics.act_ids)
         if flags & STRIKE:
-            impulse = physics.normal_force(np.flatnonzero(pair & STRIKE)) * TIME_STEP_S
-        strike = impulse > STRIKE_IMPULSE_N_S
-        if strike and not self._striking:
-            self._strikes += 1
-        self._striking = strike
-        self._max_strike_impulse = max(self._max_strike_impulse, impulse)
+            impulse = physics.normal_force(physics.contacts_with(STRIKE)) * TIME_STEP_S
+            strike = impulse > STRIKE_IMPULSE_N_S
+            if strike and not self._striking:
+                self._strikes += 1
+            self._striking = strike
+            if impulse > self._max_strike_impulse:  # max(self._max_strike_impulse, impulse)
+                self._max_strike_impulse = impulse
+        else:  # an impulse of 0, which never exceeds the maximum so far (it starts at 0)
+            self._striking = False
         if physics.at_force_limit():
             return "limit_force"
         self._held = self._held + 1 if self.is_grasping(flags) else 0
@@ -429,10 +440,10 @@ class CraneGraspEnv(gym.Env):
         """
         physics = self.physics
         d = physics.data
-        if d.qpos[physics.joint_qpos[5]] > physics.closed_q6_m:
+        if physics.qpos.item(self._q6_qpos) > physics.closed_q6_m:
             return False
-        log_pos = d.xpos[physics.log_body]
-        if log_pos[2] < self._support_z + LOG_RADIUS_M + LIFT_MARGIN_M:
+        log_pos = physics.log_pos
+        if log_pos.item(2) < self._support_z + LOG_RADIUS_M + LIFT_MARGIN_M:
             return False
         if contact_flags is None:
             contact_flags = physics.contacts()[0]
@@ -452,20 +463,40 @@ class CraneGraspEnv(gym.Env):
 
     def _shaping(self) -> float:
         physics = self.physics
-        d = physics.data
-        q4 = float(d.qpos[physics.joint_qpos[3]])
-        if q4 <= self._q4_lo + LIMIT_TOL or q4 >= self._q4_hi - LIMIT_TOL:
+        q4 = physics.qpos.item(self._q4_qpos)
+        lo, hi = self._q4_inside
+        if q4 <= lo or q4 >= hi:
             return 0.0
         if physics.yaw_error() > ORIENT_TOL_RAD:
             return 0.0
-        tip, log = d.site_xpos[physics.tip_site], d.xpos[physics.log_body]
-        dist = math.dist(tip.tolist(), (log[0], log[1], log[2] + self.kinematics.hang_m))
+        x, y, z = physics.log_pos.tolist()
+        dist = math.dist(physics.tip_pos.tolist(), (x, y, z + physics.kinematics.hang_m))
         prox = 0.5 * (math.exp(-dist / SHAPING_LENGTHS_M[0]) + math.exp(-dist / SHAPING_LENGTHS_M[1]))
-        slow = 1.0 - min(abs(float(d.qvel[self._q4_dof])) / self.speed_limit[3], 1.0)
+        slow = 1.0 - min(abs(physics.qvel.item(self._q4_dof)) / physics.speed_limit.item(3), 1.0)
         return self.shaping_weight * prox * (1.0 + slow) / 2.0
 
     # -- observation and info ------------------------------------------------------------------
-    def _frame(self) -> np.ndarray:
+    def _frame(self) -> np.ndarray | list[float]:
+        """The newest frame, as the stack stores it: a float32 array, or, nominal (no
+        perturbations, a fixed vehicle), its 30 values as floats, which the stack's float32 row
+        rounds as `astype(np.float32)` would."""
+        physics = self.physics
+        if self.perturbations or not physics.plain_sense:
+            frame = self._sensed_frame()
+            for p in self._deliver_hooks:  # what reaches the agent: late or dropped frames
+                frame = p.deliver(self, frame, self._perturb_rng)
+            return frame.astype(np.float32)
+        # The same numbers as `_sensed_frame`'s, from the same IEEE operations on plain floats.
+        values = physics.sense_list()
+        lx, ly, lz, w, x, y, z = values[:7]
+        tx, ty, tz, gx0, gx1 = values[25:]
+        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))  # quat_yaw((w, x, y, z))
+        delta = 2.0 * (math.atan2(gx1, gx0) - yaw)
+        values[25:] = (tx - lx, ty - ly, tz - lz - physics.kinematics.hang_m, math.sin(delta), math.cos(delta))
+        return values
+
+    def _sensed_frame(self) -> np.ndarray:
+        """The frame in float64, through `CranePhysics.sense` and the perturbations' `observe`."""
         frame = np.empty(FRAME_SIZE)
         tip, gx = self.physics.sense(frame)
         for p in self.perturbations:
@@ -476,9 +507,7 @@ class CraneGraspEnv(gym.Env):
         delta = 2.0 * (math.atan2(gx[1], gx[0]) - quat_yaw(frame[OBS_LOG_QUAT]))
         frame[28] = math.sin(delta)
         frame[29] = math.cos(delta)
-        for p in self._deliver_hooks:  # what reaches the agent: late or dropped frames
-            frame = p.deliver(self, frame, self._perturb_rng)
-        return frame.astype(np.float32)
+        return frame
 
     @property
     def energy_J(self) -> np.ndarray:
@@ -494,28 +523,36 @@ class CraneGraspEnv(gym.Env):
         return self._time_steps * TIME_STEP_S
 
     def _info(self, success: bool) -> dict[str, Any]:
-        tip = self._tip_state()
-        energy = self.energy_J
-        return {
+        physics = self.physics
+        tip = np.empty(7)  # self._tip_state()
+        tip[0] = t = self._time_steps * TIME_STEP_S
+        physics.tip_state(tip[1:])
+        work = physics.work
+        energy = (work if self._work_grasp is None else self._work_grasp).copy()  # self.energy_J
+        e = energy.tolist()
+        episode_lesson = self._episode_lesson
+        current_lesson = self.lessons[-1 if self.lesson is None else self.lesson]  # self.current_lesson
+        info = {
             "success": success,
             "is_success": success,  # the key SB3's Monitor and EvalCallback read
             "termination": self._reason,
-            "cycle_time_s": self.cycle_time_s,
+            "cycle_time_s": t,
             "energy_J": energy,
-            "energy_q1_q4_J": float(energy[:4].sum()),
-            "energy_total_J": self.physics.work.copy(),
+            "energy_q1_q4_J": e[0] + e[1] + e[2] + e[3],  # float(energy[:4].sum()): numpy adds 4 in order
+            "energy_total_J": work.copy(),
             "grasp_initiated": self._work_grasp is not None,
             "grasp_q": self._q_grasp,  # q1..q6 at grasp initiation (both claws first on the log), or None
             "boom_tip_pos_m": tip[1:4],
             "boom_tip_vel_m_s": tip[4:7],
-            "lesson": self.lesson if self._episode_lesson is self.current_lesson else self._episode_lesson.index,
-            "plane_height_m": self._episode_lesson.plane_height_m,
+            "lesson": self.lesson if episode_lesson is current_lesson else episode_lesson.index,
+            "plane_height_m": episode_lesson.plane_height_m,
             "ground_strikes": self._strikes,
             "max_strike_impulse_N_s": self._max_strike_impulse,
-            **({"vehicle_roll_amplitude_deg": float(np.degrees(self._roll_pitch_hi[0] - self._roll_pitch_lo[0]) / 2),
-                "vehicle_pitch_amplitude_deg": float(np.degrees(self._roll_pitch_hi[1] - self._roll_pitch_lo[1]) / 2)}
-               if self.physics.vehicle_free else {}),
         }
+        if physics.vehicle_free:
+            info["vehicle_roll_amplitude_deg"] = float(np.degrees(self._roll_pitch_hi[0] - self._roll_pitch_lo[0]) / 2)
+            info["vehicle_pitch_amplitude_deg"] = float(np.degrees(self._roll_pitch_hi[1] - self._roll_pitch_lo[1]) / 2)
+        return info
 
     # -- rendering -----------------------------------------------------------------------------
     def render(self):

@@ -34,5 +34,5 @@ TERMINATIONS = ("success", "timeout", "bunk_collision", "limit_force", "unstable
 
 def quat_yaw(q) -> float:
     """Yaw (rad) of the unit quaternion q = (w, x, y, z): its rotation about the z axis."""
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = map(float, q)
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

@@ -10,6 +10,7 @@ The task (`cranebench.env.CraneGraspEnv`) reads the crane only through it.
 from __future__ import annotations
 
 import math
+from operator import itemgetter, mul
 from pathlib import Path
 from typing import Sequence
 
@@ -38,12 +39,30 @@ HOME_Q6_M = 0.12  # claws half open, as an operator carries the grapple
 # Servo targets start offset by the static load, so the crane holds a sampled pose; the offsets
 # are measured once, after this long a settling at the home pose.
 CALIBRATION_SETTLE_S = 1.5
+# Time steps whose metered power may wait before it is added to `CranePhysics.work` (the env
+# reads it once per decision, every ACTION_REPEAT = 2 time steps).
+PENDING_TIME_STEPS = 4
 FORCE_SATURATION = 0.99  # fraction of the force limit that counts as maximum force
 LIMIT_TOL = 0.005  # rad or m from a range limit counts as at the limit
 
 # Bit flags of a contact's geom pair (see `CranePhysics.contacts`).
 BUNK, STRIKE, LOG_CLAW_R, LOG_CLAW_L, LOG_SUPPORT = 1, 2, 4, 8, 16
 BOTH_CLAWS = LOG_CLAW_R | LOG_CLAW_L
+_OBJ_SITE = int(mujoco.mjtObj.mjOBJ_SITE)
+
+
+def over_speed_bound(inv_limit: float) -> float:
+    """The largest float `b` with `b * inv_limit <= 1.0` in floating point (`inv_limit` > 0): a
+    speed `v` has `v * inv_limit > 1.0` exactly when `v > b` (the product is monotone in `v`),
+    and `v * inv_limit < -1.0` exactly when `v < -b` (rounding is symmetric)."""
+    if not 0.0 < inv_limit < math.inf:
+        raise ValueError(f"the inverse of a flow limit must be positive and finite, got {inv_limit}")
+    b = 1.0 / inv_limit
+    while b * inv_limit > 1.0:
+        b = math.nextafter(b, -math.inf)
+    while math.nextafter(b, math.inf) * inv_limit <= 1.0:
+        b = math.nextafter(b, math.inf)
+    return b
 
 
 class CranePhysics:
@@ -63,9 +82,10 @@ class CranePhysics:
         self.data = mujoco.MjData(m)
         # Views into the MjData buffers (allocated once with `data`), read every substep: an
         # attribute lookup through the bindings costs as much as the arithmetic on six numbers.
+        # `qpos`, `qvel`, `log_pos` and `tip_pos` are the task's (read them, never rebind them).
         d = self.data
-        self._force, self._velocity, self._qvel = d.actuator_force, d.actuator_velocity, d.qvel
-        self._length, self._qpos = d.actuator_length, d.qpos
+        self._force, self._velocity, self.qvel = d.actuator_force, d.actuator_velocity, d.qvel
+        self._length, self.qpos, self._ctrl, self._act = d.actuator_length, d.qpos, d.ctrl, d.act
         self._xpos, self._xquat, self._xmat, self._site_xpos = d.xpos, d.xquat, d.xmat, d.site_xpos
         self.log_length_m = float(2 * m.geom("log").size[1])  # a perturbation may change it
         self.substeps = int(round(TIME_STEP_S / m.opt.timestep))
@@ -82,8 +102,12 @@ class CranePhysics:
         self._limit_hi = self.joint_range[:3, 1] - LIMIT_TOL
         self._limits = list(zip(self.joint_qpos[:3].tolist(), self.act_ids[:3].tolist(),
                                 self._limit_lo.tolist(), self._limit_hi.tolist()))
+        self._motor_speeds = itemgetter(*self.act_dofs.tolist())  # qvel (a list) -> q1..q6 speeds
+        self._boom_positions = itemgetter(*self.joint_qpos[:3].tolist())  # qpos (a list) -> q1..q3
+        self._boom_range = tuple(zip(self._limit_lo.tolist(), self._limit_hi.tolist()))
         self._neg_rate = -self.rate
         self._inv_force_limit = 1.0 / self.force_limit
+        self._inv_force_list = self._inv_force_limit.tolist()
         # Flow limit: a dof group moving faster than its motor's limit is slowed as a whole.
         self._speed_groups = [coupled_dofs(m, a) for a in ACTUATORS]
         self._kp = m.actuator_gainprm[self.act_ids, 0].copy()
@@ -99,6 +123,9 @@ class CranePhysics:
         self._plane_geom = m.geom("lesson_plane").id
         self._plane_mocap = m.body_mocapid[m.body("lesson_plane").id]
         self._plane_conaffinity = int(m.geom_conaffinity[self._plane_geom])
+        # Views of the rows read at every time step (MjData's buffers never move).
+        self.log_pos, self._log_quat, self._log_xmat = d.xpos[self.log_body], d.xquat[self.log_body], d.xmat[self.log_body]
+        self._grapple_xmat, self.tip_pos = d.xmat[self.grapple_body], d.site_xpos[self.tip_site]
         crane_bodies = subtree_bodies(m, CRANE_ROOT)
         geom_body = m.geom_bodyid
         is_crane = np.isin(geom_body, crane_bodies)
@@ -130,16 +157,20 @@ class CranePhysics:
         self._warnings = self.data.warning.number  # a view of MjData's warning counters
         self._no_warnings = bytes(self._warnings.nbytes)
         self._sequential_act = bool(np.array_equal(self.act_ids, np.arange(m.nu)))  # ctrl[:] is ctrl[act_ids]
+        self.plain_sense = not self.vehicle_free and self._sequential_act  # `sense_list` applies
 
         self.obstacles = self._vehicle_footprints()
         self.home_q = self._home_pose()
         self.closed_q6_m = self._closed_q6()
         self.u = np.zeros(len(ACTUATORS))  # the rate-limited target speeds sent to the servos
-        self.work = np.zeros(len(ACTUATORS))  # positive work of each motor since `start`
-        self._power = np.zeros((self.substeps, len(ACTUATORS)))
-        self._power_rows = list(self._power)
-        self._v = np.empty(len(ACTUATORS))
-        self._ratio = np.empty(len(ACTUATORS))
+        self._work = np.zeros(len(ACTUATORS))  # `work` without the time steps still pending
+        # f * v after each substep of the time steps not yet added to `work` (see `work`), and the
+        # views `_add_pending_work` takes of it for k pending time steps.
+        self._power = np.zeros((PENDING_TIME_STEPS, self.substeps, len(ACTUATORS)))
+        self._power_rows = [list(block) for block in self._power]
+        self._pending = 0
+        energy = np.zeros((PENDING_TIME_STEPS, len(ACTUATORS)))  # each pending time step's work
+        self._pending_views = [(self._power[:k], energy[:k], list(energy[:k])) for k in range(PENDING_TIME_STEPS + 1)]
         self.calibrate()
 
     # -- calibration, from the model itself ----------------------------------------------------
@@ -150,6 +181,14 @@ class CranePhysics:
         # rates and the observed force fraction stay relative to the nominal limits.
         self.flow_limit = m.actuator_ctrlrange[self.act_ids, 1].copy()
         self._inv_flow_limit = 1.0 / self.flow_limit
+        # The speed check of every substep: motor k is over its flow limit when v * (1 / limit)
+        # exceeds 1 in magnitude, exactly when |v| exceeds the bound below (one per motor, q1..q6).
+        bounds = [over_speed_bound(inv) for inv in self._inv_flow_limit.tolist()]
+        self._speed_bounds = tuple((b, -b) for b in bounds)
+        # Per over-speed motor: (dofs it moves, flow limit, servo gain, actuator id), for `_limit_speed`.
+        self._speed_limits = [([int(i) for i in g], fl, kp, a) for g, fl, kp, a in
+                              zip(self._speed_groups, self.flow_limit.tolist(), self._kp.tolist(), self.act_ids.tolist())]
+        self._dt = float(m.opt.timestep)
         self.force_saturated = FORCE_SATURATION * m.actuator_forcerange[self.act_ids[:3], 1]
         self._saturated = self.force_saturated.tolist()
         self.hold_offset = self._static_offsets()
@@ -262,54 +301,87 @@ class CranePhysics:
         """Start the episode's clock and meters here."""
         self.data.time = 0.0
         self.u[:] = 0.0
-        self.work[:] = 0.0
+        self._pending = 0
+        self._work[:] = 0.0
+
+    @property
+    def work(self) -> np.ndarray:
+        """Positive work (J) of each motor since `start` (the same array at every read).
+
+        Each time step adds `max(f * v, 0)` of every substep, summed in order, times the substep.
+        The time steps' power waits in `_power` until `work` is read (or PENDING_TIME_STEPS are
+        pending), and is then added time step by time step, in order: the same numbers as adding
+        each time step's at its end, from one numpy call per operation for all the pending ones.
+        """
+        if self._pending:
+            self._add_pending_work()
+        return self._work
+
+    def _add_pending_work(self) -> None:
+        power, energy, steps = self._pending_views[self._pending]
+        self._pending = 0
+        np.maximum(power, 0.0, out=power)
+        np.add.reduce(power, 1, None, energy)  # (time steps, motors): power.sum(axis=0) of each, substeps in order
+        energy *= self._dt
+        work = self._work
+        for step in steps:  # time step by time step, as each would have added its own
+            work += step
 
     def time_step(self, target: np.ndarray) -> None:
         """Advance one 20 ms time step toward motor target speeds `target` (rad/s or m/s).
 
         The target sent to each servo moves toward `target` by at most 1/30 of its speed limit;
         each motor's positive mechanical power `f * v` is integrated over every substep (no
-        recuperation) into `work`.
+        recuperation) into `work`; a motor faster than its flow limit after a substep is slowed
+        to it (`_limit_speed`).
         """
         m, d = self.model, self.data
-        step = target - self.u
+        u = self.u
+        step = target - u
         np.minimum(np.maximum(step, self._neg_rate, out=step), self.rate, out=step)
-        self.u += step
+        u += step
         if self._sequential_act:
-            d.ctrl[:] = self.u
+            self._ctrl[:] = u
         else:
-            d.ctrl[self.act_ids] = self.u
-        power = self._power  # (substeps, actuators): f * v after each substep
-        force, velocity, qvel, dofs, v, ratio, inv = (self._force, self._velocity, self._qvel, self.act_dofs,
-                                                      self._v, self._ratio, self._inv_flow_limit)
-        step = mujoco.mj_step
-        for row in self._power_rows:
+            self._ctrl[self.act_ids] = u
+        # The substep loop is the env's innermost: one numpy call and one list per substep.
+        force, velocity, qvel, speeds, multiply = self._force, self._velocity, self.qvel, self._motor_speeds, np.multiply
+        (a0, b0), (a1, b1), (a2, b2), (a3, b3), (a4, b4), (a5, b5) = self._speed_bounds
+        step = mujoco.mj_step  # looked up per call: benchmarks/env_throughput.py times it
+        for row in self._power_rows[self._pending]:  # f * v after each substep, for `work`
             step(m, d)
-            np.multiply(force, velocity, out=row)
-            qvel.take(dofs, out=v)
-            r = np.multiply(v, inv, out=ratio).tolist()
-            if max(r) > 1.0 or min(r) < -1.0:
-                self._limit_speed(v.copy())
-        np.maximum(power, 0.0, out=power)
-        self.work += power.sum(axis=0) * m.opt.timestep
+            multiply(force, velocity, row)
+            v = v0, v1, v2, v3, v4, v5 = speeds(qvel.tolist())
+            if (v0 > a0 or v0 < b0 or v1 > a1 or v1 < b1 or v2 > a2 or v2 < b2
+                    or v3 > a3 or v3 < b3 or v4 > a4 or v4 < b4 or v5 > a5 or v5 < b5):
+                self._limit_speed(v)
+        self._pending += 1
+        if self._pending == PENDING_TIME_STEPS:
+            self._add_pending_work()
 
-    def _limit_speed(self, v: np.ndarray) -> None:
-        """A hydraulic motor is flow-limited: slow each over-speed motor, and what its loop or
-        linkage moves with it, to its speed limit (the excess kinetic energy is throttled away)."""
+    def _limit_speed(self, v: Sequence[float]) -> None:
+        """A hydraulic motor is flow-limited: slow each over-speed motor (speeds `v` of q1..q6),
+        and what its loop or linkage moves with it, to its speed limit (the excess kinetic energy
+        is throttled away)."""
         m, d = self.model, self.data
-        for k in np.flatnonzero(np.abs(v) > self.flow_limit):
-            group = self._speed_groups[k]
-            u = self._unit_dofs
-            u[:] = 0.0
-            u[group] = d.qvel[group] / v[k]  # the loop's motion per unit motor speed
-            mujoco.mj_mulM(m, d, self._mu, u)
-            inertia = float(u @ self._mu)  # effective inertia (kg or kg m^2) at the motor
-            excess = v[k] - np.sign(v[k]) * self.flow_limit[k]
-            d.qvel[group] -= excess * u[group]
+        qvel, act, u, mu, dt = self.qvel, self._act, self._unit_dofs, self._mu, self._dt
+        for vk, (group, limit, kp, a) in zip(v, self._speed_limits):
+            if not abs(vk) > limit:
+                continue
+            # Element by element in floats, the same operations as on the group's arrays.
+            per_unit = [qvel.item(i) / vk for i in group]  # the loop's motion per unit motor speed
+            u.fill(0.0)
+            for i, x in zip(group, per_unit):
+                u[i] = x
+            mujoco.mj_mulM(m, d, mu, u)
+            inertia = float(u @ mu)  # effective inertia (kg or kg m^2) at the motor
+            excess = vk - (1.0 if vk > 0 else -1.0) * limit
+            for i, x in zip(group, per_unit):
+                qvel[i] = qvel.item(i) - excess * x
             # Anti-windup: pull the servo target back by what the excess force, which the flow
             # limit did not let through, would have needed, so the servo presses on no harder
             # than the limited speed requires instead of winding up its error.
-            d.act[self.act_ids[k]] -= inertia * excess / (m.opt.timestep * self._kp[k])
+            act[a] = act.item(a) - inertia * excess / (dt * kp)
 
     # -- reading the state ---------------------------------------------------------------------
     def unstable(self) -> bool:
@@ -325,6 +397,19 @@ class CranePhysics:
             flags |= bits
         return flags, np.array(pair, np.int32)
 
+    def contact_flags(self) -> int:
+        """The OR of the current contacts' pair flags: `contacts()[0]`, without the per-contact array."""
+        table = self._pair_table
+        flags = 0
+        for a, b in self.data.contact.geom.tolist():
+            flags |= table[a][b]
+        return flags
+
+    def contacts_with(self, bit: int) -> list[int]:
+        """Indices of the current contacts whose pair flags include `bit`."""
+        table = self._pair_table
+        return [i for i, (a, b) in enumerate(self.data.contact.geom.tolist()) if table[a][b] & bit]
+
     def normal_force(self, contacts: np.ndarray) -> float:
         """Summed normal force (N) of the contacts with indices `contacts`."""
         f = np.empty(6)
@@ -336,10 +421,13 @@ class CranePhysics:
 
     def at_force_limit(self) -> bool:
         """A boom motor q1-q3 at a range limit presses with maximum force."""
-        qpos, force = self._qpos, self._force
-        for (j, a, lo, hi), saturated in zip(self._limits, self._saturated):
-            q = qpos[j]
-            if (q <= lo or q >= hi) and abs(force[a]) >= saturated:
+        q1, q2, q3 = self._boom_positions(self.qpos.tolist())
+        (lo1, hi1), (lo2, hi2), (lo3, hi3) = self._boom_range
+        if lo1 < q1 < hi1 and lo2 < q2 < hi2 and lo3 < q3 < hi3:  # none at a range limit
+            return False
+        force = self._force
+        for q, (j, a, lo, hi), saturated in zip((q1, q2, q3), self._limits, self._saturated):
+            if (q <= lo or q >= hi) and abs(force.item(a)) >= saturated:
                 return True
         return False
 
@@ -347,14 +435,14 @@ class CranePhysics:
         """Roll and pitch (rad) of the vehicle body."""
         w, x, y, z = self.data.xquat[self.vehicle_body]
         roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-        pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+        pitch = np.arcsin(min(max(2 * (w * y - z * x), -1.0), 1.0))  # np.clip's value, without its overhead
         return roll, pitch
 
-    def tip_state(self) -> np.ndarray:
-        """(x, y, z, vx, vy, vz) of the boom tip, world frame."""
-        vel = np.empty(6)
-        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.tip_site, vel, 0)
-        vel[:3] = self._site_xpos[self.tip_site]
+    def tip_state(self, out: np.ndarray | None = None) -> np.ndarray:
+        """(x, y, z, vx, vy, vz) of the boom tip, world frame (into `out`, 6 contiguous floats, if given)."""
+        vel = np.empty(6) if out is None else out
+        mujoco.mj_objectVelocity(self.model, self.data, _OBJ_SITE, self.tip_site, vel, 0)
+        vel[:3] = self.tip_pos
         return vel
 
     def sense(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -387,9 +475,19 @@ class CranePhysics:
             frame[19:25] = self._force.take(ids) * self._inv_force_limit
         return tip, gx
 
+    def sense_list(self) -> list[float]:
+        """`sense` in plain floats, where `plain_sense` (a fixed vehicle, actuators in order): the
+        sensed columns 0-24, then the boom tip (3) and the grapple's x axis (its x and y)."""
+        xmat = self._grapple_xmat
+        quat = self._log_quat.tolist()
+        if quat[0] < 0:
+            quat = [-c for c in quat]  # x * -1.0 is -x, bit for bit
+        return [*self.log_pos.tolist(), *quat, *self._length.tolist(), *self._velocity.tolist(),
+                *map(mul, self._force.tolist(), self._inv_force_list), *self.tip_pos.tolist(), xmat.item(0), xmat.item(3)]
+
     def yaw_error(self) -> float:
         """Angle (rad, 0..pi/2) between the grapple's x axis and the log's axis in the horizontal plane."""
-        grapple, log = self._xmat[self.grapple_body], self._xmat[self.log_body]
+        grapple, log = self._grapple_xmat, self._log_xmat
         g0, g1, l0, l1 = grapple.item(0), grapple.item(3), log.item(0), log.item(3)
         ang = abs(math.atan2(g0 * l1 - g1 * l0, g0 * l0 + g1 * l1))
         return min(ang, math.pi - ang)

@@ -356,6 +356,23 @@ def test_scripted_episode_keeps_speed_limits_and_energy(monkeypatch):
     assert info["energy_J"][0] < 10_000.0
 
 
+def test_frame_in_floats_is_the_numpy_frame(env):
+    """The nominal frame, computed in plain floats, is the numpy path's frame bit for bit."""
+    from cranebench.controllers import ScriptedController
+
+    ctrl = ScriptedController(env.model)
+    obs, _ = env.reset(seed=5)
+    for _ in range(150):
+        values = env._frame()
+        assert isinstance(values, list)
+        fast = np.empty(FRAME_SIZE, np.float32)
+        fast[:] = values  # as the stack stores it
+        assert fast.tobytes() == env._sensed_frame().astype(np.float32).tobytes()
+        obs, _, terminated, truncated, _ = env.step(ctrl.predict(obs))
+        if terminated or truncated:
+            break
+
+
 def test_settled_start(env):
     """The crane holds its sampled pose from the first step, and the stack holds real frames."""
     for seed in range(3):

@@ -1,12 +1,14 @@
 """The crane's physics alone, without the task; and the golden records that pin the env's behaviour."""
 
 import json
+import math
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
-from cranebench.physics import BOTH_CLAWS, LOG_SUPPORT, CranePhysics
+from cranebench.physics import BOTH_CLAWS, LOG_SUPPORT, PENDING_TIME_STEPS, CranePhysics, over_speed_bound
 
 GOLDEN = Path(__file__).parent / "golden" / "scripted_nominal_v1.jsonl"
 
@@ -41,6 +43,70 @@ def test_time_step_meters_positive_work_and_keeps_the_flow_limit(physics):
         fastest = max(fastest, abs(physics.data.qvel[physics.act_dofs[0]]))
     assert fastest == pytest.approx(physics.speed_limit[0], rel=1e-9)  # reached, never passed
     assert physics.work[0] > 1000.0 and np.all(physics.work >= 0.0)
+
+
+def test_contact_flags_agree_with_contacts(physics):
+    physics.place(physics.home_q, np.array([-1.0, -4.0]), 0.0, 0.0, plane_claws=False)
+    physics.hold(5)
+    flags, pair = physics.contacts()
+    assert physics.contact_flags() == flags and flags & LOG_SUPPORT
+    assert physics.contacts_with(LOG_SUPPORT) == np.flatnonzero(pair & LOG_SUPPORT).tolist() != []
+    assert physics.contacts_with(BOTH_CLAWS) == []
+
+
+def test_over_speed_bound_is_the_exact_threshold_of_the_speed_check(physics):
+    """Each substep compares a motor's speed v with a bound instead of computing v * (1 / limit):
+    the same answer for every float, checked at and around each bound and at random speeds."""
+    rng = np.random.default_rng(0)
+    limits = [*physics.flow_limit.tolist(), *(10.0 ** rng.uniform(-3, 2, 300)).tolist()]
+    for limit in limits:
+        inv = (1.0 / np.array([limit])).item(0)  # as `calibrate` computes it
+        b = over_speed_bound(inv)
+        speeds = [b, -b, *(limit * rng.uniform(-3.0, 3.0, 50)).tolist()]
+        for direction in (math.inf, -math.inf):
+            v = b
+            for _ in range(4):
+                v = math.nextafter(v, direction)
+                speeds += [v, -v]
+        for v in speeds:
+            assert (v * inv > 1.0 or v * inv < -1.0) == (v > b or v < -b), (limit, v)
+    with pytest.raises(ValueError):
+        over_speed_bound(0.0)
+
+
+def test_work_added_when_read_is_the_work_of_each_time_step(physics, monkeypatch):
+    """`work` adds the pending time steps' power when it is read: bit for bit what adding each time
+    step's `max(f * v, 0)`, summed over its substeps in order, times the substep gives, whether it
+    is read after every time step or once after more time steps than the buffer holds."""
+    power = []
+    step = mujoco.mj_step
+
+    def metered_step(m, d):
+        step(m, d)
+        power.append(d.actuator_force * d.actuator_velocity)
+    monkeypatch.setattr(mujoco, "mj_step", metered_step)
+
+    def run(read_every: bool) -> tuple[np.ndarray, list]:
+        physics.place(physics.home_q, np.array([-1.0, -4.0]), 0.3, 0.0, plane_claws=False)
+        physics.start()
+        power.clear()
+        rng = np.random.default_rng(1)
+        seen = []
+        for _ in range(2 * PENDING_TIME_STEPS + 3):
+            physics.time_step(physics.speed_limit * rng.uniform(-1.0, 1.0, 6))
+            if read_every:
+                seen.append(physics.work.copy())
+        return physics.work.copy(), seen
+
+    late, _ = run(read_every=False)
+    every, seen = run(read_every=True)
+    expected, work = [], np.zeros(6)
+    for k in range(0, len(power), physics.substeps):  # the eager formula, one time step at a time
+        work += np.maximum(np.array(power[k:k + physics.substeps]), 0.0).sum(axis=0) * physics.model.opt.timestep
+        expected.append(work.copy())
+    assert late.tobytes() == every.tobytes() == expected[-1].tobytes()
+    assert [w.tobytes() for w in seen] == [w.tobytes() for w in expected]
+    assert late[0] > 0.0
 
 
 def test_golden_records_of_the_scripted_controller(tmp_path):
