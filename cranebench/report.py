@@ -272,6 +272,12 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         if cfg.get("lesson_mix"):
             start += f", rehearsing lessons {cfg.get('lesson_mix_from', 0)}+ in {cfg['lesson_mix']:.0%} of episodes"
         start += f", gamma {cfg.get('gamma', 0.995):g}"
+        if cfg.get("perturb"):
+            start += f", under {' + '.join(cfg['perturb'])}"
+        if cfg.get("randomize"):
+            start += f", randomized per episode: {', '.join(cfg['randomize'])}"
+        if cfg.get("grasp_shaping"):
+            start += f", grasp potential {cfg['grasp_shaping']:g}"
         reward = (f"success reward / (1 + E / {cfg.get('energy_scale_J', 1e4) / 1e3:g} kJ)^{cfg.get('energy_exponent', 1.0):g}"
                   if cfg.get("energy") else "no energy term")
         if cfg.get("shaping_weight", 0.02) == 0:

@@ -214,6 +214,11 @@ def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_pat
     (tmp_path / "A" / "metadata.json").write_text(json.dumps({**meta, "steps": 600_000, "run_steps": 1_007_616}))
     assert training_origins(tmp_path, ["A"])[0].endswith(
         "seed 3; the best checkpoint at 600,000 of a 1,007,616-step run (20 min)")
+    cfg = json.loads((tmp_path / "A" / "config.json").read_text())
+    cfg["config"]["randomize"] = ["position-noise:radius_m=0:0.16", "slope.grade=0:0.2"]
+    (tmp_path / "A" / "config.json").write_text(json.dumps(cfg))
+    assert ("gamma 0.99, randomized per episode: position-noise:radius_m=0:0.16, slope.grade=0:0.2; no energy term"
+            in training_origins(tmp_path, ["A"])[0])
 
 
 def test_curves_plots_run_folders_and_rejects_a_folder_without_a_log(tmp_path):
