@@ -33,8 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parent.parent
+from _baseline import ROOT, extract, load  # noqa: E402 (this folder's shared helpers)
 
 
 def record_actions(env, ctrl, steps: int, seed: int) -> tuple[list, str]:
@@ -153,19 +152,6 @@ class Worker:
     def close(self) -> None:
         self.proc.stdin.close()
         self.proc.wait()
-
-
-def load() -> str:
-    return "load %.2f %.2f %.2f" % os.getloadavg()
-
-
-def extract(rev: str, into: Path) -> Path:
-    """The package and presets of git revision `rev`, extracted under `into`."""
-    into.mkdir(parents=True, exist_ok=True)
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "cranebench", "perturbations"],
-                             capture_output=True, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
-    return into
 
 
 def report(name: str, steps: int, rounds: list[dict]) -> float:

@@ -33,7 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from _baseline import ROOT, extract, load  # noqa: E402 (this folder's shared helpers)
+
 PRESETS = ("nominal", "dynamic-vehicle", "slope", "position-noise-1r", "position-noise-2r", "orientation-noise", "mass")
 
 # Run in a subprocess against whichever package PYTHONPATH holds (the baseline has no
@@ -65,19 +66,6 @@ print(json.dumps({"wall_s": wall, "episodes": sum(len(f) for f in frames),
                   "dirs": [f.attrs["dir"] for f in frames], "calls": calls, "workers_started": started,
                   "package": cranebench.__file__}))
 """
-
-
-def load() -> str:
-    return "load %.2f %.2f %.2f" % os.getloadavg()
-
-
-def extract(rev: str, into: Path) -> Path:
-    """The package and presets of git revision `rev`, extracted under `into`."""
-    into.mkdir(parents=True, exist_ok=True)
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "cranebench", "perturbations"],
-                             capture_output=True, check=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
-    return into
 
 
 def measure(tree: Path, policy: str, episodes: int, workers: int, conditions: list[tuple[str, ...]], results: Path,
