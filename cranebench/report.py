@@ -1314,10 +1314,10 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
     if not probe_results:
         md += ["No input probes in the store (`cranebench probe POLICY --results DIR`: success under a fixed "
                "offset on one observation channel at a time).", ""]
+    if probe_results:
+        from cranebench.probe import heat_map
     for k, result in enumerate(probe_results, start=1):
         name = f"probe_{k}.png"
-        from cranebench.probe import heat_map
-
         heat_map(result, figs / name)
         nom = result["nominal"]
         figure(10, name, f"{result['policy']}: success under a fixed offset on one input",

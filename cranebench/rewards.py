@@ -48,7 +48,7 @@ class GraspPotential(gym.Wrapper):
         """`Phi` of the current state (without the terminal convention)."""
         crane = self.env.unwrapped
         physics = crane.physics
-        if physics.contacts()[0] & BOTH_CLAWS != BOTH_CLAWS:
+        if physics.contact_flags() & BOTH_CLAWS != BOTH_CLAWS:
             return 0.0
         lift = float(physics.data.xpos[physics.log_body][2]) - (crane._support_z + LOG_RADIUS_M)
         return self.weight * (1.0 + min(max(lift, 0.0) / LIFT_MARGIN_M, 1.0)) / 2.0
