@@ -10,9 +10,16 @@ earns `gamma * Phi(s') - Phi(s)`, so the shaping of a whole episode telescopes t
 Its potential marks the two stages between reaching and success that the sparse reward gives no
 signal for, and whose absence makes a from-scratch policy hover beside the log with the grapple
 open (`reports/training-ablation/`): both claws on the log, and the log rising off its support.
+An optional third term marks a closed grapple away from the log as worse than an open one: the
+first lessons put the log between the start grapple's open claws, so without it a from-scratch
+policy learns to close on a timer wherever the log is, and from lesson 2 on it hovers with a shut
+grapple beside the log (`reports/training-ablation/`, "v1 from-scratch runs"); with it, closing
+early costs what reopening earns back.
 """
 
 from __future__ import annotations
+
+import math
 
 import gymnasium as gym
 
@@ -20,27 +27,40 @@ from cranebench.env import LIFT_MARGIN_M
 from cranebench.model import LOG_RADIUS_M
 from cranebench.physics import BOTH_CLAWS
 
-__all__ = ["GraspPotential"]
+__all__ = ["GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M"]
+
+# Distances from the grasp centre to the log's centre: within MISS_FREE_M a closed grapple costs
+# nothing (the scripted controller's claws touch the log at d = 0.20-0.22 m, and the lesson-0 log
+# starts at 0.22-0.26 m), and MISS_LENGTH_M farther it costs 63% of `miss_weight`.
+MISS_FREE_M = 0.3
+MISS_LENGTH_M = 0.3
 
 
 class GraspPotential(gym.Wrapper):
     """Adds `gamma * Phi(s') - Phi(s)` to every decision's reward, with
 
         Phi = weight * [both claws touch the log] * (1 + min(lift / LIFT_MARGIN_M, 1)) / 2
+          - miss_weight * closure * (1 - exp(-(max(d - MISS_FREE_M, 0) / MISS_LENGTH_M) ** 2))
 
     where `lift` is the log centre's height above its resting height on the current support
-    (ground or lesson plane), clipped at 0. `Phi` of a terminal state is 0 (a success or a
-    failure ends the potential); a timeout keeps its state's potential, since PPO bootstraps
-    from it. `gamma` must be the agent's discount for the optimal policy to stay unchanged.
+    (ground or lesson plane), clipped at 0; `closure` is how far the grapple has closed from
+    its start opening, 0 open to 1 at `closed_q6_m` (clipped); and `d` is the distance from the
+    hanging grapple's grasp centre to the log's centre (the env's proximity shaping measures
+    the same distance). `Phi` of a terminal state is 0 (a success or a failure ends the
+    potential); a timeout keeps its state's potential, since PPO bootstraps from it. `gamma`
+    must be the agent's discount for the optimal policy to stay unchanged.
     """
 
-    def __init__(self, env: gym.Env, weight: float, gamma: float):
+    def __init__(self, env: gym.Env, weight: float, gamma: float, miss_weight: float = 0.0):
         super().__init__(env)
         if weight < 0:
             raise ValueError(f"grasp shaping weight must not be negative, got {weight}")
+        if miss_weight < 0:
+            raise ValueError(f"miss shaping weight must not be negative, got {miss_weight}")
         if not 0 < gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {gamma}")
         self.weight = float(weight)
+        self.miss_weight = float(miss_weight)
         self.gamma = float(gamma)
         self._phi = 0.0
 
@@ -48,10 +68,19 @@ class GraspPotential(gym.Wrapper):
         """`Phi` of the current state (without the terminal convention)."""
         crane = self.env.unwrapped
         physics = crane.physics
+        phi = 0.0
+        if self.miss_weight:
+            open_q6 = physics.home_q.item(5)
+            closure = (open_q6 - physics.qpos.item(crane._q6_qpos)) / (open_q6 - physics.closed_q6_m)
+            if closure > 0.0:
+                x, y, z = physics.log_pos.tolist()
+                d = math.dist(physics.tip_pos.tolist(), (x, y, z + physics.kinematics.hang_m))
+                far = max(d - MISS_FREE_M, 0.0) / MISS_LENGTH_M
+                phi -= self.miss_weight * min(closure, 1.0) * (1.0 - math.exp(-far * far))
         if physics.contact_flags() & BOTH_CLAWS != BOTH_CLAWS:
-            return 0.0
+            return phi
         lift = float(physics.data.xpos[physics.log_body][2]) - (crane._support_z + LOG_RADIUS_M)
-        return self.weight * (1.0 + min(max(lift, 0.0) / LIFT_MARGIN_M, 1.0)) / 2.0
+        return phi + self.weight * (1.0 + min(max(lift, 0.0) / LIFT_MARGIN_M, 1.0)) / 2.0
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)

@@ -79,6 +79,9 @@ class TrainConfig:
     # Weight of the potential-based grasp shaping (`cranebench.rewards.GraspPotential`; not in the
     # paper): both claws on the log, then the log lifting. Training envs only; 0: off.
     grasp_shaping: float = 0.0
+    # Weight of its miss term: a grapple closed away from the log costs up to this much potential
+    # (`GraspPotential`'s `miss_weight`; not in the paper). Needs grasp_shaping's wrapper; 0: off.
+    miss_shaping: float = 0.0
     clip_reward: float = 10.0  # VecNormalize's bound on a normalized reward (SB3's default 10)
     advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
     advance_window: int = 20
@@ -134,6 +137,7 @@ class TrainConfig:
             (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
             (self.eval_episodes >= 0, f"eval_episodes must not be negative, got {self.eval_episodes}"),
             (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
+            (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
             (self.clip_reward > 0, f"clip_reward must be positive, got {self.clip_reward}"),
             (self.target_kl >= 0, f"target_kl must be 0 (off) or positive, got {self.target_kl}"),
             (self.value_warmup_rollouts >= 0,
@@ -187,7 +191,7 @@ class TrainConfig:
 
 
 def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, gamma: float = 1.0,
-              randomized: tuple = ()):
+              randomized: tuple = (), miss_shaping: float = 0.0):
     def thunk():
         if randomized:
             from cranebench.gym_env import CraneGraspGymEnv
@@ -198,10 +202,10 @@ def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, 
             from cranebench.env import CraneGraspEnv
 
             env = CraneGraspEnv(lesson=lesson, **kwargs)
-        if grasp_shaping:
+        if grasp_shaping or miss_shaping:
             from cranebench.rewards import GraspPotential
 
-            env = GraspPotential(env, grasp_shaping, gamma)
+            env = GraspPotential(env, grasp_shaping, gamma, miss_shaping)
         env.reset(seed=seed)
         return env
     return thunk
@@ -212,7 +216,7 @@ def make_vec_env(config: TrainConfig, lesson: int) -> VecEnv:
 
     randomized = config.randomized()
     thunks = [_make_env(config.training_env_kwargs(), lesson, config.seed * 1000 + i, config.grasp_shaping, config.gamma,
-                        randomized) for i in range(config.n_envs)]
+                        randomized, config.miss_shaping) for i in range(config.n_envs)]
     if config.vec_env == "shared" and config.n_envs > 1:
         from cranebench.vec_env import SharedMemoryVecEnv
 

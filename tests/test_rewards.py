@@ -48,3 +48,26 @@ def test_a_bad_weight_or_discount_is_refused():
         GraspPotential(CraneGraspEnv(), -1.0, 0.99)
     with pytest.raises(ValueError, match="gamma"):
         GraspPotential(CraneGraspEnv(), 1.0, 0.0)
+
+
+def _close_then_open(lesson: int, miss: float = 20.0):
+    """Potentials of a grapple shut in place for 1.5 s and then reopened for 2 s."""
+    env = GraspPotential(CraneGraspEnv(lesson=lesson), 0.0, 0.995, miss)
+    env.reset(seed=3)
+    phis = [env.potential()]
+    for command in [-1.0] * 45 + [1.0] * 60:
+        action = np.zeros(6)
+        action[5] = command
+        env.step(action)
+        phis.append(env.potential())
+    return np.array(phis)
+
+
+def test_the_miss_term_charges_a_grapple_shut_away_from_the_log_and_repays_reopening():
+    far = _close_then_open(lesson=2)  # the log starts 0.3-0.7 m off the grapple's axis
+    assert -1.0 < far[0] <= 0.0  # open at the start (settled under gravity): next to no charge
+    assert far[45] == pytest.approx(-20.0, abs=1.0)  # shut beside the log: nearly the whole weight
+    assert far[-1] == pytest.approx(0.0, abs=0.5)  # reopened: repaid
+    near = _close_then_open(lesson=0)  # the log between the open claws
+    assert np.abs(near).max() < 0.5  # shutting on the log costs nothing
+    assert np.all(_close_then_open(lesson=2, miss=0.0) == 0.0)  # the term off
