@@ -14,7 +14,11 @@ An optional third term marks a closed grapple away from the log as worse than an
 first lessons put the log between the start grapple's open claws, so without it a from-scratch
 policy learns to close on a timer wherever the log is, and from lesson 2 on it hovers with a shut
 grapple beside the log (`reports/training-ablation/`, "v1 from-scratch runs"); with it, closing
-early costs what reopening earns back.
+early costs what reopening earns back. The term applies only to episodes whose log starts out of
+the open claws' reach (farther than `MISS_FREE_M`): charged from the first lesson, it taught a
+from-scratch run to keep the grapple open and never find a grasp (0 successes in 0.52M steps,
+`checkpoints/ablation/M-all-seed1`), since a random policy's grapple drifts away from the log
+(median distance 1.4 m) while its claws close.
 """
 
 from __future__ import annotations
@@ -46,7 +50,8 @@ class GraspPotential(gym.Wrapper):
     (ground or lesson plane), clipped at 0; `closure` is how far the grapple has closed from
     its start opening, 0 open to 1 at `closed_q6_m` (clipped); and `d` is the distance from the
     hanging grapple's grasp centre to the log's centre (the env's proximity shaping measures
-    the same distance). `Phi` of a terminal state is 0 (a success or a failure ends the
+    the same distance). The miss term is 0 throughout an episode whose `d` at reset is at most
+    `MISS_FREE_M` (the log starts between the open claws). `Phi` of a terminal state is 0 (a success or a failure ends the
     potential); a timeout keeps its state's potential, since PPO bootstraps from it. `gamma`
     must be the agent's discount for the optimal policy to stay unchanged.
     """
@@ -63,19 +68,24 @@ class GraspPotential(gym.Wrapper):
         self.miss_weight = float(miss_weight)
         self.gamma = float(gamma)
         self._phi = 0.0
+        self._miss = False  # whether this episode's miss term applies
+
+    def grasp_distance(self) -> float:
+        """Distance from the hanging grapple's grasp centre to the log's centre (m)."""
+        physics = self.env.unwrapped.physics
+        x, y, z = physics.log_pos.tolist()
+        return math.dist(physics.tip_pos.tolist(), (x, y, z + physics.kinematics.hang_m))
 
     def potential(self) -> float:
         """`Phi` of the current state (without the terminal convention)."""
         crane = self.env.unwrapped
         physics = crane.physics
         phi = 0.0
-        if self.miss_weight:
+        if self._miss:
             open_q6 = physics.home_q.item(5)
             closure = (open_q6 - physics.qpos.item(crane._q6_qpos)) / (open_q6 - physics.closed_q6_m)
             if closure > 0.0:
-                x, y, z = physics.log_pos.tolist()
-                d = math.dist(physics.tip_pos.tolist(), (x, y, z + physics.kinematics.hang_m))
-                far = max(d - MISS_FREE_M, 0.0) / MISS_LENGTH_M
+                far = max(self.grasp_distance() - MISS_FREE_M, 0.0) / MISS_LENGTH_M
                 phi -= self.miss_weight * min(closure, 1.0) * (1.0 - math.exp(-far * far))
         if physics.contact_flags() & BOTH_CLAWS != BOTH_CLAWS:
             return phi
@@ -84,6 +94,7 @@ class GraspPotential(gym.Wrapper):
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
+        self._miss = self.miss_weight > 0 and self.grasp_distance() > MISS_FREE_M
         self._phi = self.potential()
         return obs, info
 
