@@ -126,6 +126,9 @@ class CraneGraspEnv(gym.Env):
     | lesson_mix, lesson_mix_from | probability that an episode draws its lesson uniformly from
       lessons `lesson_mix_from` up to the selected one (the full task: the last lesson), so the log's support height and area vary and its
       raw height carries no cue of the grasp's phase; `info["lesson"]` is the episode's lesson |
+    | start_jitter | scale of the start pose's uniform jitter about the home pose on q1-q5 (1: the
+      paper's small jitter, `START_JITTER`; q6 always starts open); a training setting, so that no
+      lesson puts the log at the same place under the start grapple |
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(1 / (TIME_STEP_S * ACTION_REPEAT))}
@@ -152,6 +155,7 @@ class CraneGraspEnv(gym.Env):
         failure_return: str = "forfeit",
         lesson_mix: float = 0.0,
         lesson_mix_from: int = 0,
+        start_jitter: float = 1.0,
     ):
         if log_length_m <= 2 * LOG_RADIUS_M:
             raise ValueError(f"log_length_m must exceed the log diameter {2 * LOG_RADIUS_M} m, got {log_length_m}")
@@ -162,6 +166,9 @@ class CraneGraspEnv(gym.Env):
             raise ValueError(f"lesson_mix must be in [0, 1], got {lesson_mix}")
         self.lesson_mix = float(lesson_mix)
         self.lesson_mix_from = int(lesson_mix_from)
+        if not start_jitter >= 0.0:
+            raise ValueError(f"start_jitter must not be negative, got {start_jitter}")
+        self._start_jitter = START_JITTER * np.array([start_jitter] * 5 + [1.0])
         if n_stack < 1:
             raise ValueError(f"n_stack must be at least 1, got {n_stack}")
         if render_mode not in (None, "rgb_array"):
@@ -286,7 +293,7 @@ class CraneGraspEnv(gym.Env):
         if self.lesson_mix and rng.random() < self.lesson_mix:
             lesson = self.lessons[int(rng.integers(min(self.lesson_mix_from, lesson.index), lesson.index + 1))]
         self._episode_lesson = lesson
-        q = physics.home_q + rng.uniform(-1.0, 1.0, len(ACTUATORS)) * START_JITTER
+        q = physics.home_q + rng.uniform(-1.0, 1.0, len(ACTUATORS)) * self._start_jitter
         q = np.clip(q, physics.joint_range[:, 0], physics.joint_range[:, 1])
         self._support_z = 0.0 if lesson.on_ground else lesson.plane_height_m
         x_lo, x_hi, y_lo, y_hi = lesson.area_m

@@ -84,3 +84,25 @@ def test_the_lesson_advances_at_30_percent_of_20_episodes_and_not_below():
     assert progress.lesson == 1 and calls == [("set_lesson", (1,))]
     _block(cb, successes=6, n=20, lesson=1)  # exactly 30%: advances
     assert progress.lesson == 2 and calls[-1] == ("set_lesson", (2,))
+
+
+def _start_distances(start_jitter: float, n: int = 40) -> np.ndarray:
+    """Horizontal distance from the start grasp centre to the lesson-0 log, over n seeds."""
+    from cranebench.rewards import GraspPotential
+
+    env = GraspPotential(CraneGraspEnv(lesson=0, log_length_m=1.5, start_jitter=start_jitter), 0.0, 1.0)
+    out = []
+    for seed in range(n):
+        env.reset(seed=seed)
+        physics = env.unwrapped.physics
+        out.append((float(np.hypot(*(physics.tip_pos[:2] - physics.log_pos[:2]))), float(physics.qpos[env.unwrapped._q6_qpos])))
+    return np.array(out)
+
+
+def test_a_wider_start_jitter_moves_the_lesson_zero_log_off_the_grapple_and_keeps_it_open():
+    paper, wide = _start_distances(1.0), _start_distances(3.0)
+    assert np.median(paper[:, 0]) < 0.2  # the paper's start: the log under the grapple
+    assert np.median(wide[:, 0]) > 2 * np.median(paper[:, 0])  # q1 and q4 jitter 3x: the log off to a side
+    assert np.all(np.abs(wide[:, 1] - paper[:, 1]) < 0.03)  # q6 keeps the paper's jitter: open
+    with pytest.raises(ValueError, match="start_jitter"):
+        CraneGraspEnv(start_jitter=-1.0)
