@@ -287,7 +287,7 @@ def sensitivity(
     n: Annotated[int, typer.Option("--n", help="Base samples (sobol, a power of 2: N x (parameters + 2) episodes) or trajectories (morris: N x (parameters + 1) episodes).")] = 64,
     levels: Annotated[int, typer.Option(help="Grid levels of a Morris design.")] = 4,
     perturb: Annotated[Optional[list[str]], typer.Option("--perturb", "-p", help="Fixed perturbations under the design, as for eval; a design parameter of the same kind changes it.")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the sampler and base seed of the episodes: episode i is seeded from (seed, i) as in eval.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the sampler and base seed of the episodes: the episodes of block b of the design (a Saltelli base sample, a Morris trajectory) are seeded from (seed, b) as eval seeds its episode b.")] = 0,
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
     batch: Annotated[int, typer.Option(help="Environments stepped together in each worker.")] = 8,
     results: Annotated[Path, typer.Option(help="Results store.")] = Path("results"),

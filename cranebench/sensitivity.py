@@ -13,9 +13,13 @@ How a design lives in the results store (`cranebench.evaluation`): it is a condi
 (prefixed by the `--perturb` condition, `dynamic-vehicle+design-...`, when there is one). Its
 manifest holds the design under `design` (method, parameters and bounds, N, seed, Morris levels,
 the SALib version that drew it); each record holds the episode's parameter values as
-`x_<kind>.<param>` columns. Episode i is seeded from (seed, i) exactly as in `cranebench eval`, so
-log placements and start states are common random numbers across designs and against the
-nominal run; the sampler is seeded with the same seed. Both samplers draw prefixes: the design of
+`x_<kind>.<param>` columns. The episodes of one block of the design (a Saltelli base sample's
+A, AB_1..AB_D and B rows; a Morris trajectory's D + 1 points) share one seed, (seed, block) as
+`cranebench eval` seeds its episode `block`: common random numbers, so the rows of a block differ
+in their parameters alone, which is what the estimators difference. Seeded per row instead, a
+binary success is mostly the episode's own log placement, and every parameter's total index comes
+out near 1 and every first-order one near 0 (A-seed1, 5 parameters, N = 256: ST 0.74-1.14, S1
+-0.15-0.04). The sampler is seeded with the same seed. Both samplers draw prefixes: the design of
 N is the first rows of the design of 2N, so a larger N extends a stored design and a smaller one
 is answered from it. A resume checks the stored records' parameter values against the design.
 
@@ -223,6 +227,14 @@ class Design(ParamTable):
         return self.rows[episode]
 
     @property
+    def rows_per_block(self) -> int:
+        return len(self.params) + (2 if self.method == "sobol" else 1)
+
+    def seed_index(self, episode: int) -> int:
+        """One seed per block of the design (common random numbers within a block)."""
+        return episode // self.rows_per_block
+
+    @property
     def key(self) -> str:
         """The condition's name in the store; N is not part of it (designs are prefixes)."""
         method = "sobol" if self.method == "sobol" else f"morris{self.levels}"
@@ -236,12 +248,12 @@ class Design(ParamTable):
     def identity(self) -> dict:
         """What a stored design must match to be resumed or extended."""
         return {"method": self.method, "seed": self.seed, "levels": self.levels if self.method == "morris" else None,
+                "episode_seeds": "per block",
                 "params": [{"name": p.name, "kind": p.kind, "param": p.param, "low": p.low, "high": p.high,
                             "integer": p.integer, "bounds": p.bounds} for p in self.params]}
 
     def describe(self) -> dict:
-        rows_per = len(self.params) + (2 if self.method == "sobol" else 1)
-        return {**self.identity(), "n": self.n, "episodes": self.episodes, "rows_per_block": rows_per,
+        return {**self.identity(), "n": self.n, "episodes": self.episodes, "rows_per_block": self.rows_per_block,
                 "calc_second_order": False if self.method == "sobol" else None, "salib": _salib_version(),
                 "columns": [p.column for p in self.params]}
 

@@ -70,7 +70,8 @@ def test_design_runs_resumes_without_rerunning_and_repeats(tmp_path, monkeypatch
     # Each record holds its episode's parameter vector, and the episode's perturbations were applied.
     for i, row in frame.iterrows():
         assert (row["x_slope.grade"], row["x_log.mass_scale"]) == config.design.rows[i]
-        assert row["seed"] == episode_seed(0, i)  # seeded as in eval: common random numbers
+        # One seed per Saltelli block (D + 2 = 4 rows), as eval seeds its episode `block`: common random numbers.
+        assert row["seed"] == episode_seed(0, i // 4)
     assert frame["x_slope.grade"].between(0, 0.3).all() and frame["x_log.mass_scale"].between(1, 2).all()
 
     # The same command through the CLI, another batch size, another folder: the same records.
@@ -176,3 +177,20 @@ def test_bad_input_gets_one_line_and_exit_2(args, message, tmp_path):
     assert len(result.output.strip().splitlines()) == 1, result.output
     assert message in result.output
     assert not any(tmp_path.iterdir())
+
+
+def test_common_random_numbers_per_block_keep_an_episodes_own_luck_out_of_the_indices():
+    """Success as an episode's own luck (its seed's draw) against a threshold set by the grade: seeded
+    per block, the inert mass scale gets no index; seeded per row, it would get the luck's."""
+    design = make_design(parse_params(["slope.grade=0:1", "mass.scale=1:2"]), "sobol", 512, seed=3)
+    x = np.array(design.rows)
+    for seeds, inert_is_clean in (([design.seed_index(i) for i in range(len(x))], True), (range(len(x)), False)):
+        luck = np.array([np.random.default_rng(episode_seed(0, s)).random() for s in seeds])
+        success = luck < 0.2 + 0.6 * x[:, 0]
+        frame = pd.DataFrame({"episode": np.arange(len(x)), "success": success, "cycle_time_s": 5.0,
+                              "energy_q1_q4_J": 1e4, "x_slope.grade": x[:, 0], "x_mass.scale": x[:, 1]})
+        s = analyze(frame, design.describe())["outputs"]["success"]
+        if inert_is_clean:
+            assert abs(s["ST"][1]) < 0.05 and s["ST"][0] > 0.3
+        else:
+            assert s["ST"][1] > 0.3  # the luck shows up as the inert parameter's total index
