@@ -41,11 +41,14 @@ def _lerp(a: float, b: float, s: float) -> float:
 
 
 def build_lessons(start_xy: tuple[float, float], start_yaw: float,
-                  start_plane_m: float) -> tuple[Lesson, ...]:
+                  start_plane_m: float, claw_plane_from: int = EXPANDING_LESSONS) -> tuple[Lesson, ...]:
     """All lessons for a grapple starting above `start_xy` with yaw `start_yaw`.
 
     `start_plane_m` is the plane height just beneath the start grapple. The last lesson is the
-    full task: plane at ground level, full log area.
+    full task: plane at ground level, full log area. The claws collide with the plane from
+    lesson `claw_plane_from` on (the paper: once the plane starts to sink, lesson 4); before it
+    they pass through it, and a grapple lowered past a log of lessons 1-3 reaches the bunk stakes
+    beneath (`reports/training-ablation/`).
     """
     x0, y0 = start_xy
     patch = (x0 - START_HALF_SIZE_M, x0 + START_HALF_SIZE_M, y0 - START_HALF_SIZE_M, y0 + START_HALF_SIZE_M)
@@ -58,5 +61,5 @@ def build_lessons(start_xy: tuple[float, float], start_yaw: float,
         yaw = tuple(_lerp(a, b, s) for a, b in zip(yaw0, TASK_YAW_RAD))
         drop = max(0, k - EXPANDING_LESSONS + 1)
         height = max(start_plane_m - drop * PLANE_STEP_M, 0.0)
-        lessons.append(Lesson(k, round(height, 6), area, yaw, plane_claw_collision=k >= EXPANDING_LESSONS))
+        lessons.append(Lesson(k, round(height, 6), area, yaw, plane_claw_collision=k >= claw_plane_from))
     return tuple(lessons)

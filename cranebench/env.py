@@ -10,7 +10,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from cranebench.curriculum import Lesson, build_lessons
+from cranebench.curriculum import EXPANDING_LESSONS, Lesson, build_lessons
 from cranebench.model import ACTUATORS, LOG_RADIUS_M, SCENE_XML
 from cranebench.observation import (
     ACTION_REPEAT,
@@ -129,6 +129,8 @@ class CraneGraspEnv(gym.Env):
     | start_jitter | scale of the start pose's uniform jitter about the home pose on q1-q5 (1: the
       paper's small jitter, `START_JITTER`; q6 always starts open); a training setting, so that no
       lesson puts the log at the same place under the start grapple |
+    | claw_plane_from | the first lesson whose plane the claws collide with (4, the paper's: lessons
+      0-3 let them through; 0: every lesson) |
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(1 / (TIME_STEP_S * ACTION_REPEAT))}
@@ -156,6 +158,7 @@ class CraneGraspEnv(gym.Env):
         lesson_mix: float = 0.0,
         lesson_mix_from: int = 0,
         start_jitter: float = 1.0,
+        claw_plane_from: int = EXPANDING_LESSONS,
     ):
         if log_length_m <= 2 * LOG_RADIUS_M:
             raise ValueError(f"log_length_m must exceed the log diameter {2 * LOG_RADIUS_M} m, got {log_length_m}")
@@ -169,6 +172,9 @@ class CraneGraspEnv(gym.Env):
         if not start_jitter >= 0.0:
             raise ValueError(f"start_jitter must not be negative, got {start_jitter}")
         self._start_jitter = START_JITTER * np.array([start_jitter] * 5 + [1.0])
+        if isinstance(claw_plane_from, bool) or not isinstance(claw_plane_from, (int, np.integer)) or claw_plane_from < 0:
+            raise ValueError(f"claw_plane_from must be a lesson index >= 0, got {claw_plane_from!r}")
+        self._claw_plane_from = int(claw_plane_from)
         if n_stack < 1:
             raise ValueError(f"n_stack must be at least 1, got {n_stack}")
         if render_mode not in (None, "rgb_array"):
@@ -270,7 +276,7 @@ class CraneGraspEnv(gym.Env):
         # Lesson 0's log lies between the start grapple's open claws, just below their grasp
         # centre: closing and lifting grasps it (the curriculum's first step, paper sec. III-D).
         start_plane = round(float(centre[2]) - LOG_RADIUS_M - START_BELOW_GRASP_M, 2)
-        return build_lessons((float(centre[0]), float(centre[1])), g_yaw, start_plane)
+        return build_lessons((float(centre[0]), float(centre[1])), g_yaw, start_plane, self._claw_plane_from)
 
     def set_lesson(self, lesson: int | None) -> None:
         """Select curriculum lesson `lesson` (None: the full task) for the following episodes."""

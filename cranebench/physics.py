@@ -123,6 +123,7 @@ class CranePhysics:
         self._plane_geom = m.geom("lesson_plane").id
         self._plane_mocap = m.body_mocapid[m.body("lesson_plane").id]
         self._plane_conaffinity = int(m.geom_conaffinity[self._plane_geom])
+        self._plane_body = m.body("lesson_plane").id
         # Views of the rows read at every time step (MjData's buffers never move).
         self.log_pos, self._log_quat, self._log_xmat = d.xpos[self.log_body], d.xquat[self.log_body], d.xmat[self.log_body]
         self._grapple_xmat, self.tip_pos = d.xmat[self.grapple_body], d.site_xpos[self.tip_site]
@@ -282,10 +283,15 @@ class CranePhysics:
         self.kinematics.set_pose(d, q)
         if support_z <= 0.0:
             d.mocap_pos[self._plane_mocap] = (0.0, 0.0, -1.0)
-            m.geom_conaffinity[self._plane_geom] = self._plane_conaffinity
+            conaffinity = self._plane_conaffinity
         else:
             d.mocap_pos[self._plane_mocap] = (0.0, 0.0, support_z)
-            m.geom_conaffinity[self._plane_geom] = self._plane_conaffinity | (self._claw_mask if plane_claws else 0)
+            conaffinity = self._plane_conaffinity | (self._claw_mask if plane_claws else 0)
+        # MuJoCo's broad phase first filters body pairs by the bodies' compiled contype and
+        # conaffinity (the OR of their geoms'), so the plane's body must change with its geom:
+        # with the geom's alone, the claws passed through the plane in every lesson.
+        m.geom_conaffinity[self._plane_geom] = conaffinity
+        m.body_conaffinity[self._plane_body] = conaffinity
         a = self.log_qpos
         d.qpos[a:a + 3] = (log_xy[0], log_xy[1], support_z + LOG_RADIUS_M)
         d.qpos[a + 3:a + 7] = (np.cos(log_yaw / 2), 0.0, 0.0, np.sin(log_yaw / 2))

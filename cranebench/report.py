@@ -282,6 +282,8 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
             start += f", miss potential {cfg['miss_shaping']:g}"
         if cfg.get("start_jitter", 1.0) != 1.0:
             start += f", start jitter x{cfg['start_jitter']:g}"
+        if cfg.get("claw_plane_from", 4) != 4:
+            start += f", claws on the plane from lesson {cfg['claw_plane_from']}"
         reward = (f"success reward / (1 + E / {cfg.get('energy_scale_J', 1e4) / 1e3:g} kJ)^{cfg.get('energy_exponent', 1.0):g}"
                   if cfg.get("energy") else "no energy term")
         if cfg.get("shaping_weight", 0.02) == 0:

@@ -94,6 +94,9 @@ class TrainConfig:
     # paper, whose jitter is 1): the log then lies elsewhere under the start grapple in every
     # lesson, so no lesson rewards a close on a timer. The checkpoint evaluation keeps 1.
     start_jitter: float = 1.0
+    # The first lesson whose artificial plane the claws collide with (the env's `claw_plane_from`;
+    # the paper's 4). Training envs only; the full task has no plane.
+    claw_plane_from: int = 4
     target_kl: float = 0.0  # stop a PPO update's epochs early past this KL divergence (0: never)
     # Generalized state-dependent exploration (gSDE, Raffin et al. 2021; SB3's `use_sde`): noise
     # that stays the same for `sde_sample_freq` decisions (-1: a whole rollout), so that it survives
@@ -143,6 +146,7 @@ class TrainConfig:
             (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
             (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
             (self.start_jitter >= 0, f"start_jitter must not be negative, got {self.start_jitter}"),
+            (self.claw_plane_from >= 0, f"claw_plane_from must not be negative, got {self.claw_plane_from}"),
             (self.clip_reward > 0, f"clip_reward must be positive, got {self.clip_reward}"),
             (self.target_kl >= 0, f"target_kl must be 0 (off) or positive, got {self.target_kl}"),
             (self.value_warmup_rollouts >= 0,
@@ -186,7 +190,8 @@ class TrainConfig:
 
     def training_env_kwargs(self) -> dict:
         """`env_kwargs` with the perturbations: the training envs' and the demonstrations' env."""
-        return {**self.env_kwargs(), "perturbations": self.perturbations(), "start_jitter": self.start_jitter}
+        return {**self.env_kwargs(), "perturbations": self.perturbations(), "start_jitter": self.start_jitter,
+                "claw_plane_from": self.claw_plane_from}
 
     def env_kwargs(self) -> dict:
         return {"log_length_m": self.log_length_m, "energy": self.energy,

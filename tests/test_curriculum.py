@@ -106,3 +106,28 @@ def test_a_wider_start_jitter_moves_the_lesson_zero_log_off_the_grapple_and_keep
     assert np.all(np.abs(wide[:, 1] - paper[:, 1]) < 0.03)  # q6 keeps the paper's jitter: open
     with pytest.raises(ValueError, match="start_jitter"):
         CraneGraspEnv(start_jitter=-1.0)
+
+
+def _lowest_claw_z(lesson: int, claw_plane_from: int = 4) -> tuple[float, float]:
+    """Lowest claw tine centre while the boom lowers the open grapple for 4 s, and the plane's top."""
+    env = CraneGraspEnv(lesson=lesson, log_length_m=1.5, claw_plane_from=claw_plane_from)
+    env.reset(seed=0)
+    m, d = env.model, env.physics.data
+    claws = [g for g in range(m.ngeom) if (m.geom(g).name or "").startswith("claw")]
+    lowest = np.inf
+    for _ in range(100):
+        action = np.zeros(6)
+        action[1], action[5] = -1.0, 1.0  # lower the main boom, keep the grapple open
+        *_, terminated, truncated, _ = env.step(action)
+        lowest = min(lowest, min(float(d.geom_xpos[g][2]) for g in claws))
+        if terminated or truncated:
+            break
+    return lowest, env.current_lesson.plane_height_m
+
+
+def test_the_claws_rest_on_the_plane_from_their_lesson_on_and_pass_through_it_before():
+    through, plane = _lowest_claw_z(lesson=0)  # lessons 0-3 (the paper's): the claws pass the plane
+    assert through < plane - 1.0
+    for lesson, first in ((4, 4), (0, 0)):  # from lesson 4 by default, from lesson 0 with claw_plane_from=0
+        lowest, plane = _lowest_claw_z(lesson, first)
+        assert plane - 0.1 < lowest < plane + 0.5  # the tines stop on the plane's top
