@@ -71,7 +71,9 @@ class EpisodeStatsCallback(BaseCallback):
             p.episodes += 1
             ok = bool(info.get("success", False))
             p.recent.append(ok)
-            p.reasons.append(info.get("termination", ""))
+            # A training time limit (`train_time_limit_s`, gymnasium's TimeLimit) ends an episode
+            # that the env has not ended: a timeout too.
+            p.reasons.append(info.get("termination") or ("timeout" if info.get("TimeLimit.truncated") else ""))
             if "episode" in info:
                 p.returns.append(info["episode"]["r"])
             if ok:

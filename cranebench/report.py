@@ -284,6 +284,8 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
             start += f", start jitter x{cfg['start_jitter']:g}"
         if cfg.get("claw_plane_from", 4) != 4:
             start += f", claws on the plane from lesson {cfg['claw_plane_from']}"
+        if cfg.get("train_time_limit_s"):
+            start += f", training episodes cut at {cfg['train_time_limit_s']:g} s"
         reward = (f"success reward / (1 + E / {cfg.get('energy_scale_J', 1e4) / 1e3:g} kJ)^{cfg.get('energy_exponent', 1.0):g}"
                   if cfg.get("energy") else "no energy term")
         if cfg.get("shaping_weight", 0.02) == 0:

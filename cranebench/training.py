@@ -97,6 +97,10 @@ class TrainConfig:
     # The first lesson whose artificial plane the claws collide with (the env's `claw_plane_from`;
     # the paper's 4). Training envs only; the full task has no plane.
     claw_plane_from: int = 4
+    # A training episode is cut (truncated, so PPO bootstraps from its value) after this many
+    # seconds; 0: the task's own 40 s (paper, sec. III-C). Not in the paper: a from-scratch policy
+    # that misses or flings the log spends the rest of 40 s hovering, most of a rollout's samples.
+    train_time_limit_s: float = 0.0
     target_kl: float = 0.0  # stop a PPO update's epochs early past this KL divergence (0: never)
     # Generalized state-dependent exploration (gSDE, Raffin et al. 2021; SB3's `use_sde`): noise
     # that stays the same for `sde_sample_freq` decisions (-1: a whole rollout), so that it survives
@@ -147,6 +151,7 @@ class TrainConfig:
             (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
             (self.start_jitter >= 0, f"start_jitter must not be negative, got {self.start_jitter}"),
             (self.claw_plane_from >= 0, f"claw_plane_from must not be negative, got {self.claw_plane_from}"),
+            (self.train_time_limit_s >= 0, f"train_time_limit_s must not be negative, got {self.train_time_limit_s}"),
             (self.clip_reward > 0, f"clip_reward must be positive, got {self.clip_reward}"),
             (self.target_kl >= 0, f"target_kl must be 0 (off) or positive, got {self.target_kl}"),
             (self.value_warmup_rollouts >= 0,
@@ -201,7 +206,7 @@ class TrainConfig:
 
 
 def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, gamma: float = 1.0,
-              randomized: tuple = (), miss_shaping: float = 0.0):
+              randomized: tuple = (), miss_shaping: float = 0.0, time_limit_s: float = 0.0):
     def thunk():
         if randomized:
             from cranebench.gym_env import CraneGraspGymEnv
@@ -216,6 +221,13 @@ def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, 
             from cranebench.rewards import GraspPotential
 
             env = GraspPotential(env, grasp_shaping, gamma, miss_shaping)
+        if time_limit_s:
+            from gymnasium.wrappers import TimeLimit
+
+            from cranebench.observation import ACTION_REPEAT
+            from cranebench.physics import TIME_STEP_S
+
+            env = TimeLimit(env, max_episode_steps=max(1, round(time_limit_s / (TIME_STEP_S * ACTION_REPEAT))))
         env.reset(seed=seed)
         return env
     return thunk
@@ -226,7 +238,7 @@ def make_vec_env(config: TrainConfig, lesson: int) -> VecEnv:
 
     randomized = config.randomized()
     thunks = [_make_env(config.training_env_kwargs(), lesson, config.seed * 1000 + i, config.grasp_shaping, config.gamma,
-                        randomized, config.miss_shaping) for i in range(config.n_envs)]
+                        randomized, config.miss_shaping, config.train_time_limit_s) for i in range(config.n_envs)]
     if config.vec_env == "shared" and config.n_envs > 1:
         from cranebench.vec_env import SharedMemoryVecEnv
 

@@ -205,3 +205,24 @@ def test_training_under_domain_randomization(tmp_path):
     grades = [ps[2].grade for ps in kinds]
     assert all(0 <= g <= 0.2 for g in grades) and grades[0] != grades[1]  # each env draws its own
     venv.close()
+
+
+def test_a_training_time_limit_truncates_episodes_and_logs_them_as_timeouts():
+    import numpy as np
+
+    from cranebench.callbacks import EpisodeStatsCallback, RunProgress
+    from cranebench.training import TrainConfig, make_vec_env
+
+    venv = make_vec_env(TrainConfig(n_envs=1, train_time_limit_s=2.0), 0)
+    venv.reset()
+    progress = RunProgress({"steps": 0, "episodes": 0, "lesson": 0, "n_lessons": 42, "plane_heights": [0.0] * 42,
+                            "wall_time_s": 0.0})
+    stats = EpisodeStatsCallback(progress)
+    for n in range(1, 60):
+        _, _, dones, infos = venv.step(np.zeros((1, 6)))
+        if dones[0]:
+            break
+    assert n == 50 and infos[0]["TimeLimit.truncated"]  # 2 s of 40 ms decisions, truncated, not terminated
+    stats.locals = {"dones": dones, "infos": infos}
+    stats._on_step()
+    assert progress.rate_of("timeout") == 1.0
