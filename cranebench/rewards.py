@@ -34,8 +34,9 @@ from cranebench.physics import BOTH_CLAWS
 __all__ = ["GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M"]
 
 # Distances from the grasp centre to the log's centre: within MISS_FREE_M a closed grapple costs
-# nothing (the scripted controller's claws touch the log at d = 0.20-0.22 m, and the lesson-0 log
-# starts at 0.22-0.26 m), and MISS_LENGTH_M farther it costs 63% of `miss_weight`.
+# nothing (the scripted controller's claws touch the log at d = 0.20-0.22 m; the lesson-0 log starts
+# at d = 0.07-0.32 m, 5th to 95th percentile, so 7.5% of lesson-0 episodes have the term), and
+# MISS_LENGTH_M farther it costs 63% of `miss_weight`.
 MISS_FREE_M = 0.3
 MISS_LENGTH_M = 0.3
 
@@ -51,9 +52,10 @@ class GraspPotential(gym.Wrapper):
     its start opening, 0 open to 1 at `closed_q6_m` (clipped); and `d` is the distance from the
     hanging grapple's grasp centre to the log's centre (the env's proximity shaping measures
     the same distance). The miss term is 0 throughout an episode whose `d` at reset is at most
-    `MISS_FREE_M` (the log starts between the open claws). `Phi` of a terminal state is 0 (a success or a failure ends the
-    potential); a timeout keeps its state's potential, since PPO bootstraps from it. `gamma`
-    must be the agent's discount for the optimal policy to stay unchanged.
+    `MISS_FREE_M` (the log starts between the open claws). `Phi` of a terminal state is 0 (a
+    success or a failure ends the potential); a timeout keeps its state's potential, since PPO
+    bootstraps from it. `gamma` must be the agent's discount for the optimal policy to stay
+    unchanged.
     """
 
     def __init__(self, env: gym.Env, weight: float, gamma: float, miss_weight: float = 0.0):
