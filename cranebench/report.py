@@ -1274,8 +1274,9 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
         ranges = ", ".join(f"{n} in [{lo:g}, {hi:g}]" for n, (lo, hi) in zip(analysis["params"], analysis["ranges"]))
         md += [f"### 9.{k}. {e.policy}: {'Sobol' if sobol else 'Morris'} design over {len(analysis['params'])} parameters",
                "", f"{ranges}; {analysis['episodes']} episodes (N = {analysis['n']}), seed {e.seed}, fixed "
-               f"perturbations: {base}. Episode i is seeded from (seed, i) as in every evaluation, so the log "
-               "placements are those of the nominal run.", ""]
+               f"perturbations: {base}. The episodes of one block of the design ({'a base sample' if sobol else 'a trajectory'}) "
+               "share one seed, that of the nominal run's episode of the block's number (common random numbers), "
+               "so the rows that the indices difference differ in their parameters alone.", ""]
         header = ["parameter"] + [f"{res['label']}: {'S1 / ST' if sobol else 'mu* / sigma'}"
                                   for res in analysis["outputs"].values()]
         rows = []
