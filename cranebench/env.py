@@ -482,8 +482,7 @@ class CraneGraspEnv(gym.Env):
             return 0.0
         if physics.yaw_error() > ORIENT_TOL_RAD:
             return 0.0
-        x, y, z = physics.log_pos.tolist()
-        dist = math.dist(physics.tip_pos.tolist(), (x, y, z + physics.kinematics.hang_m))
+        dist = physics.grasp_distance()
         prox = 0.5 * (math.exp(-dist / SHAPING_LENGTHS_M[0]) + math.exp(-dist / SHAPING_LENGTHS_M[1]))
         slow = 1.0 - min(abs(physics.qvel.item(self._q4_dof)) / physics.speed_limit.item(3), 1.0)
         return self.shaping_weight * prox * (1.0 + slow) / 2.0

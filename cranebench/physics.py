@@ -491,6 +491,12 @@ class CranePhysics:
         return [*self.log_pos.tolist(), *quat, *self._length.tolist(), *self._velocity.tolist(),
                 *map(mul, self._force.tolist(), self._inv_force_list), *self.tip_pos.tolist(), xmat.item(0), xmat.item(3)]
 
+    def grasp_distance(self) -> float:
+        """Distance (m) from the hanging grapple's grasp centre (the boom tip less the hang) to the
+        log's centre: what the task's proximity shaping and the training potentials measure."""
+        x, y, z = self.log_pos.tolist()
+        return math.dist(self.tip_pos.tolist(), (x, y, z + self.kinematics.hang_m))
+
     def yaw_error(self) -> float:
         """Angle (rad, 0..pi/2) between the grapple's x axis and the log's axis in the horizontal plane."""
         grapple, log = self._grapple_xmat, self._log_xmat

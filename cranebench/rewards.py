@@ -73,10 +73,8 @@ class GraspPotential(gym.Wrapper):
         self._miss = False  # whether this episode's miss term applies
 
     def grasp_distance(self) -> float:
-        """Distance from the hanging grapple's grasp centre to the log's centre (m)."""
-        physics = self.env.unwrapped.physics
-        x, y, z = physics.log_pos.tolist()
-        return math.dist(physics.tip_pos.tolist(), (x, y, z + physics.kinematics.hang_m))
+        """`CranePhysics.grasp_distance` of the wrapped env (m)."""
+        return self.env.unwrapped.physics.grasp_distance()
 
     def potential(self) -> float:
         """`Phi` of the current state (without the terminal convention)."""

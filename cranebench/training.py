@@ -205,8 +205,12 @@ class TrainConfig:
                 "lesson_mix_from": self.lesson_mix_from}
 
 
-def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, gamma: float = 1.0,
-              randomized: tuple = (), miss_shaping: float = 0.0, time_limit_s: float = 0.0):
+def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int, seed: int):
+    """A thunk for one training env: `kwargs` are `config.training_env_kwargs()` (its own
+    perturbation objects) and `randomized` `config.randomized()`; the training-only wrappers
+    (grasp potential, time limit) follow `config`."""
+    grasp_shaping, miss_shaping, time_limit_s = config.grasp_shaping, config.miss_shaping, config.train_time_limit_s
+
     def thunk():
         if randomized:
             from cranebench.gym_env import CraneGraspGymEnv
@@ -220,7 +224,7 @@ def _make_env(kwargs: dict, lesson: int, seed: int, grasp_shaping: float = 0.0, 
         if grasp_shaping or miss_shaping:
             from cranebench.rewards import GraspPotential
 
-            env = GraspPotential(env, grasp_shaping, gamma, miss_shaping)
+            env = GraspPotential(env, grasp_shaping, config.gamma, miss_shaping)
         if time_limit_s:
             from gymnasium.wrappers import TimeLimit
 
@@ -237,8 +241,8 @@ def make_vec_env(config: TrainConfig, lesson: int) -> VecEnv:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     randomized = config.randomized()
-    thunks = [_make_env(config.training_env_kwargs(), lesson, config.seed * 1000 + i, config.grasp_shaping, config.gamma,
-                        randomized, config.miss_shaping, config.train_time_limit_s) for i in range(config.n_envs)]
+    thunks = [_make_env(config, config.training_env_kwargs(), randomized, lesson, config.seed * 1000 + i)
+              for i in range(config.n_envs)]
     if config.vec_env == "shared" and config.n_envs > 1:
         from cranebench.vec_env import SharedMemoryVecEnv
 
