@@ -7,7 +7,10 @@ times the vec env's step and reset inside the training itself (the same trajecto
 what that split allows on 2 cores at best: 2 / (env time + learner time) per agent step, the rate
 of a perfect overlap of env and learner over both cores.
 
-    python benchmarks/train_throughput.py [--steps 81920] [--envs 8] [--vec-env dummy batched shared subproc]
+    python benchmarks/train_throughput.py [--steps 81920] [--envs 16] [--vec-env dummy batched shared subproc]
+
+Every other setting is `cranebench train`'s default (16 envs x 512 decisions per rollout, batches
+of 1,024, 5 epochs; `--envs` keeps the rollout's 8,192 decisions); no checkpoint evaluation.
 """
 
 from __future__ import annotations
@@ -125,10 +128,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=81_920)
     parser.add_argument("--vec-env", nargs="+", default=["dummy", "batched", "shared"])
-    parser.add_argument("--envs", type=int, default=8, help="environments; n_steps keeps the rollout at 2,048 x 8 / envs")
+    default = TrainConfig()
+    rollout = default.n_envs * default.n_steps
+    parser.add_argument("--envs", type=int, default=default.n_envs,
+                        help=f"environments; n_steps keeps the rollout at {rollout:,} decisions")
     args = parser.parse_args()
-    n_steps = 256 * 8 // args.envs
-    base = TrainConfig(name="bench", steps=args.steps, checkpoint_every=10**12, n_envs=args.envs, n_steps=n_steps)
+    n_steps = rollout // args.envs
+    base = TrainConfig(name="bench", steps=args.steps, checkpoint_every=10**12, eval_episodes=0, n_envs=args.envs,
+                       n_steps=n_steps)
     print(f"{args.envs} envs x {n_steps} steps per rollout")
     top = ceiling(base, args.steps)
     print(f"SB3 PPO on a trivial env (ceiling):     {top:8.0f} agent steps/s")

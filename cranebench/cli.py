@@ -66,12 +66,12 @@ def demo(
 def train(
     energy: Annotated[bool, typer.Option("--energy", help="Scale the success reward inversely with q1-q4 energy.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of the run.")] = 0,
-    steps: Annotated[Optional[int], typer.Option(help="Total agent steps \\[default: 5,000,000, or the resumed run's].")] = None,
-    envs: Annotated[int, typer.Option(help="Parallel environments.")] = 8,
+    steps: Annotated[Optional[int], typer.Option(help="Total agent steps (40-ms decisions) \\[default: 17,500,000, the paper's budget, or the resumed run's].")] = None,
+    envs: Annotated[Optional[int], typer.Option(help="Parallel environments \\[default: 16].")] = None,
     name: Annotated[Optional[str], typer.Option(help="Folder under --policies-dir (default: A, or E with --energy).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --policies-dir/NAME (--name is needed) from its checkpoint.")] = False,
-    vec_env: Annotated[str, typer.Option(help="'batched' (envs packed into --workers processes), 'subproc' (a process per env) or 'dummy' (one process).")] = "dummy",
-    workers: Annotated[int, typer.Option(help="Processes of the batched vec env.")] = 2,
+    vec_env: Annotated[Optional[str], typer.Option(help="'dummy' (one process), 'batched' (envs packed into --workers processes), 'shared' (as batched, arrays through shared memory) or 'subproc' (a process per env) \\[default: dummy].")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="Processes of the batched and shared vec envs \\[default: 2].")] = None,
     policies_dir: Annotated[Path, typer.Option(help="Where policies are written.")] = Path("policies"),
     seeds: Annotated[Optional[str], typer.Option(help="Several runs, one per seed, e.g. 1,2,3: named NAME-seedS.")] = None,
     backend: Annotated[str, typer.Option(help="With --seeds: 'local' (in turn) or 'ray' (parallel tasks).")] = "local",
@@ -107,8 +107,9 @@ def train(
             config = dataclasses.replace(config, steps=steps if steps is not None else config.steps,
                                          tensorboard=str(tensorboard) if tensorboard else config.tensorboard)
         else:
-            config = TrainConfig(name=run_name, energy=energy, seed=seed, steps=steps if steps is not None else 5_000_000,
-                                 n_envs=envs, vec_env=vec_env, workers=workers)
+            given = {"steps": steps, "n_envs": envs, "vec_env": vec_env, "workers": workers}
+            config = TrainConfig(name=run_name, energy=energy, seed=seed,
+                                 **{k: v for k, v in given.items() if v is not None})
             config = config_with_overrides(config, config_file, set_ or [])
             if tensorboard:
                 config = dataclasses.replace(config, tensorboard=str(tensorboard))

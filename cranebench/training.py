@@ -53,54 +53,66 @@ LOG_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_return"
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Every setting of a training run. Defaults are the paper's (sec. III-C) where it gives one."""
+    """Every setting of a training run. The defaults are the from-scratch recipe that moves through
+    the paper's curriculum here (the "T recipe", `reports/training-ablation/README.md`): the
+    paper's (sec. III-C, III-D) where it works, and where it stalled here, the change that a run in
+    that report showed to work, each marked below with what the paper has instead.
+    """
 
     name: str = "A"
     energy: bool = False
     seed: int = 0
-    steps: int = 5_000_000
-    n_envs: int = 8
+    steps: int = 17_500_000  # the paper's budget: 35M 20-ms steps, i.e. 17.5M 40-ms decisions
+    n_envs: int = 16
     n_stack: int = 8
-    learning_rate: float = 1e-3  # decays linearly to 0
-    clip_range: float = 0.3
-    ent_coef: float = 0.01
+    # The paper's PPO settings are lr 1e-3, clip 0.3 and entropy 0.01 (ML-Agents' "beta", not the
+    # same quantity as SB3's ent_coef); with them the report's `paper-settings` run learned to hover
+    # with the grapple open, 0% success from 0.1M steps on.
+    learning_rate: float = 3e-4  # decays linearly to 0
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
     gae_lambda: float = 0.95
     gamma: float = 0.995
-    n_steps: int = 256  # per env and rollout (estimate)
-    batch_size: int = 512  # (estimate)
+    n_steps: int = 512  # per env and rollout: 16 x 512 = 8,192 decisions (estimate)
+    batch_size: int = 1024  # (estimate)
     n_epochs: int = 5  # (estimate)
     net_arch: tuple[int, ...] = (256, 256, 256)
-    log_std_init: float = -0.5  # initial log std of the Gaussian policy (estimate; SB3's default 0
-    # let the entropy bonus drive the std above 1 before any grasp was found, in a trial run here)
+    # Initial log std of the Gaussian policy, std 0.5 (estimate; SB3's default 0 let the entropy
+    # bonus drive the std above 1 before any grasp was found, in a trial run here).
+    log_std_init: float = -0.7
     log_length_m: float = 1.5  # the paper trains on 1.5 m logs
     energy_scale_J: float = 10_000.0
     energy_exponent: float = 1.0  # success reward / (1 + E / energy_scale_J) ** energy_exponent
     shaping_weight: float = 0.02  # the env's proximity shaping per decision (0: sparse reward only)
     # Weight of the potential-based grasp shaping (`cranebench.rewards.GraspPotential`; not in the
     # paper): both claws on the log, then the log lifting. Training envs only; 0: off.
-    grasp_shaping: float = 0.0
+    grasp_shaping: float = 20.0
     # Weight of its miss term: a grapple closed away from the log costs up to this much potential
     # (`GraspPotential`'s `miss_weight`; not in the paper). Needs grasp_shaping's wrapper; 0: off.
-    miss_shaping: float = 0.0
-    clip_reward: float = 10.0  # VecNormalize's bound on a normalized reward (SB3's default 10)
+    miss_shaping: float = 20.0
+    # VecNormalize's bound on a normalized reward (SB3's default 10 cut a normalized success to 10).
+    clip_reward: float = 100.0
     advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
-    advance_window: int = 20
+    # Episodes of the current lesson per block that the gate judges (the paper: 20, which passes
+    # lessons on lucky blocks).
+    advance_window: int = 100
     start_lesson: int = 0
     # Probability that an episode rehearses a lesson drawn uniformly from those up to the current
     # one (not in the paper): the log's support height then varies, so its raw height is no cue.
-    lesson_mix: float = 0.0
+    lesson_mix: float = 0.3
     lesson_mix_from: int = 0  # the first lesson that rehearsal draws from
     # Scale of the training envs' start-pose jitter on q1-q5 (the env's `start_jitter`; not in the
     # paper, whose jitter is 1): the log then lies elsewhere under the start grapple in every
     # lesson, so no lesson rewards a close on a timer. The checkpoint evaluation keeps 1.
     start_jitter: float = 1.0
     # The first lesson whose artificial plane the claws collide with (the env's `claw_plane_from`;
-    # the paper's 4). Training envs only; the full task has no plane.
-    claw_plane_from: int = 4
+    # the paper's 4: before it they dove through the plane and hit the bunk). Training envs only;
+    # the full task has no plane.
+    claw_plane_from: int = 0
     # A training episode is cut (truncated, so PPO bootstraps from its value) after this many
     # seconds; 0: the task's own 40 s (paper, sec. III-C). Not in the paper: a from-scratch policy
     # that misses or flings the log spends the rest of 40 s hovering, most of a rollout's samples.
-    train_time_limit_s: float = 0.0
+    train_time_limit_s: float = 12.0
     target_kl: float = 0.0  # stop a PPO update's epochs early past this KL divergence (0: never)
     # Generalized state-dependent exploration (gSDE, Raffin et al. 2021; SB3's `use_sde`): noise
     # that stays the same for `sde_sample_freq` decisions (-1: a whole rollout), so that it survives
@@ -115,8 +127,8 @@ class TrainConfig:
     value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
     # Deterministic evaluation on the full task (3 m log on the ground) at every checkpoint;
     # the best checkpoint so far is kept in `best/`. 0 episodes: off.
-    eval_episodes: int = 0
-    checkpoint_every: int = 200_000
+    eval_episodes: int = 20
+    checkpoint_every: int = 1_000_000
     vec_env: str = "dummy"  # "dummy" (one process), "batched" (envs packed into `workers` processes),
     # "shared" (as batched, arrays through shared memory) or "subproc"
     workers: int = 2  # processes of the batched vec env
@@ -414,6 +426,37 @@ def check_resumable(run_dir: Path, steps: int) -> None:
                           f"(pass --steps above {done:,} to train it further)")
 
 
+# Options of `cranebench train` that set a field; every other field is set with --set FIELD=VALUE.
+_TRAIN_OPTIONS = {"name": "--name", "seed": "--seed", "steps": "--steps", "n_envs": "--envs",
+                  "vec_env": "--vec-env", "workers": "--workers"}
+_NOT_RECIPE = ("tensorboard",)  # where the logs also go, not how the policy trains
+
+
+def reproduce_command(config: TrainConfig, policies_dir: Path | str = "checkpoints") -> str:
+    """The `cranebench train` command that trains `config` from scratch: its name, seed and steps,
+    and every setting that differs from today's defaults (so it stays true when defaults change)."""
+    import shlex
+
+    default = TrainConfig()
+    parts = ["cranebench", "train", *(["--energy"] if config.energy else [])]
+    parts += ["--name", config.name, "--seed", str(config.seed), "--steps", str(config.steps)]
+    for field in dataclasses.fields(TrainConfig):
+        key, value = field.name, getattr(config, field.name)
+        if key in ("name", "seed", "steps", "energy", *_NOT_RECIPE) or value == getattr(default, key):
+            continue
+        if key in ("perturb", "randomize"):
+            for spec in value:
+                parts += [f"--{key}", spec]
+        elif key in _TRAIN_OPTIONS:
+            parts += [_TRAIN_OPTIONS[key], str(value)]
+        else:
+            text = (",".join(map(str, value)) if isinstance(value, tuple)
+                    else str(value).lower() if isinstance(value, bool) else str(value))
+            parts += ["--set", f"{key}={text}"]
+    parts += ["--policies-dir", str(policies_dir)]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
 def saved_config(run_dir: Path) -> TrainConfig:
     """The configuration a run in `run_dir` was started with."""
     path = Path(run_dir) / CONFIG_FILE
@@ -464,7 +507,9 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
             with open(run_dir / EVAL_FILE, "w", newline="") as f:
                 csv.writer(f).writerow(EVAL_COLUMNS)
     _write_json(run_dir / CONFIG_FILE, {"config": dataclasses.asdict(config), "command": command,
-                                        "commands": commands, "version": __version__,
+                                        "commands": commands,
+                                        "reproduce": reproduce_command(config, policies_dir),
+                                        "version": __version__,
                                         "perturbations": [p.spec_string() for p in config.perturbations()],
                                         "randomized": [f"{p.name}={p.low:g}:{p.high:g}" for p in config.randomized()]})
 

@@ -26,14 +26,16 @@ def _serve(cmd: str, data, envs: list, remote) -> bool:
     """The commands both worker kinds answer alike; False once `close` has closed the envs."""
     if cmd == "call":
         name, args, kwargs, local = data
-        remote.send([getattr(envs[i], name)(*args, **kwargs) for i in local])
+        # Through the wrappers (TimeLimit, the grasp potential) to the env that has the method,
+        # as SB3's in-process vec env reaches it.
+        remote.send([envs[i].get_wrapper_attr(name)(*args, **kwargs) for i in local])
     elif cmd == "get":
         name, local = data
         remote.send([envs[i].get_wrapper_attr(name) for i in local])
     elif cmd == "set":
         name, value, local = data
         for i in local:
-            setattr(envs[i], name, value)
+            envs[i].set_wrapper_attr(name, value)
         remote.send(None)
     elif cmd == "wrapped":
         cls, local = data

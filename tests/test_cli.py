@@ -157,7 +157,11 @@ def test_a_resume_never_writes_a_shipped_policy_and_a_finished_run_says_so(tmp_p
 def test_help_shows_defaults_written_in_brackets():
     result = runner.invoke(app, ["train", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
     text = " ".join(result.output.replace("\u2502", " ").split())
-    assert result.exit_code == 0 and "Total agent steps [default: 5,000,000, or the resumed run's]" in text
+    defaults = TrainConfig()  # the help states the defaults a new run really takes
+    assert result.exit_code == 0
+    assert f"Total agent steps (40-ms decisions) [default: {defaults.steps:,}, the paper's budget, or the resumed run's]" in text
+    assert f"Parallel environments [default: {defaults.n_envs}]" in text
+    assert f"[default: {defaults.vec_env}]" in text and f"vec envs [default: {defaults.workers}]" in text
     result = runner.invoke(app, ["report", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
     text = " ".join(result.output.replace("\u2502", " ").split())
     assert result.exit_code == 0 and "one in the store [default: A, or the first trained policy]" in text

@@ -62,11 +62,11 @@ def _block(cb, successes, n, lesson=0):
     cb._on_step()
 
 
-def _callback(lesson=0, n_lessons=42):
-    config = TrainConfig()  # the rule as training runs it
+def _callback(lesson=0, n_lessons=42, window=20):
+    config = TrainConfig()  # the rule as training runs it, over the paper's window of 20 by default
     progress = RunProgress({"steps": 0, "episodes": 0, "lesson": lesson, "n_lessons": n_lessons,
                             "plane_heights": [0.0] * n_lessons, "wall_time_s": 0.0})
-    cb = CurriculumCallback(progress, advance_success=config.advance_success, window=config.advance_window)
+    cb = CurriculumCallback(progress, advance_success=config.advance_success, window=window)
     calls = []
     envs = SimpleNamespace(env_method=lambda name, *args, **kw: calls.append((name, args)))
     cb.model = SimpleNamespace(get_env=lambda: envs)
@@ -84,6 +84,21 @@ def test_the_lesson_advances_at_30_percent_of_20_episodes_and_not_below():
     assert progress.lesson == 1 and calls == [("set_lesson", (1,))]
     _block(cb, successes=6, n=20, lesson=1)  # exactly 30%: advances
     assert progress.lesson == 2 and calls[-1] == ("set_lesson", (2,))
+
+
+def test_the_default_gate_judges_blocks_of_100_episodes_of_the_current_lesson():
+    """The default gate (`cranebench train`'s): 30% over consecutive blocks of 100 episodes of the
+    current lesson; rehearsed episodes of an earlier lesson do not count."""
+    config = TrainConfig()
+    assert (config.advance_success, config.advance_window) == (0.3, 100)
+    cb, progress, calls = _callback(lesson=5, window=config.advance_window)
+    _block(cb, successes=100, n=100, lesson=2)  # rehearsals, all successes: nothing
+    _block(cb, successes=29, n=100, lesson=5)  # 29%: stays
+    assert progress.lesson == 5 and not calls
+    _block(cb, successes=30, n=60, lesson=5)  # 30 of 60 so far of the next block: not yet judged
+    assert progress.lesson == 5
+    _block(cb, successes=0, n=40, lesson=5)  # the block is full at 30 of 100: advances
+    assert progress.lesson == 6 and calls == [("set_lesson", (6,))]
 
 
 def _start_distances(start_jitter: float, n: int = 40) -> np.ndarray:

@@ -10,7 +10,7 @@ from cranebench.policies import BatchActor, PolicyError, resolve
 from cranebench.training import TrainConfig, train
 
 CUE = "cranebench.probe:LogHeightCue"
-TINY = dict(n_envs=2, n_steps=64, batch_size=64, n_epochs=1, vec_env="dummy", net_arch=(32, 32),
+TINY = dict(n_envs=2, n_steps=64, batch_size=64, n_epochs=1, vec_env="dummy", net_arch=(32, 32), eval_episodes=0,
             checkpoint_every=128)
 
 

@@ -58,7 +58,8 @@ def test_a_killed_worker_loses_only_its_chunk(local_ray, tmp_path):
 
 
 def test_one_training_run_per_seed(local_ray, tmp_path):
-    base = TrainConfig(name="S", steps=128, n_envs=2, n_steps=64, batch_size=64, n_epochs=1, net_arch=(16, 16))
+    base = TrainConfig(name="S", steps=128, n_envs=2, n_steps=64, batch_size=64, n_epochs=1, net_arch=(16, 16),
+                       eval_episodes=0)
     dirs = train_seeds(base, [1, 2], policies_dir=tmp_path, backend="ray")
     assert [Path(d).name for d in dirs] == ["S-seed1", "S-seed2"]
     for d, seed in zip(dirs, (1, 2)):

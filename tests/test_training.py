@@ -14,7 +14,7 @@ from cranebench.training import RunFinished, TrainConfig, make_vec_env, train
 
 runner = CliRunner()
 
-TINY = dict(n_envs=2, n_steps=64, batch_size=64, n_epochs=1, vec_env="dummy", net_arch=(32, 32),
+TINY = dict(n_envs=2, n_steps=64, batch_size=64, n_epochs=1, vec_env="dummy", net_arch=(32, 32), eval_episodes=0,
             checkpoint_every=128)
 
 
@@ -65,6 +65,9 @@ def test_checkpoint_and_resume_continue_steps_and_normalization(tmp_path):
     assert steps == sorted(steps) and steps[-1] == 512
     recorded = json.loads((run / "config.json").read_text())
     assert recorded["config"]["steps"] == 512
+    assert recorded["reproduce"] == f"cranebench train --name r --seed 0 --steps 512 --envs 2 --set n_steps=64 " \
+        f"--set batch_size=64 --set n_epochs=1 --set net_arch=32,32 --set eval_episodes=0 --set checkpoint_every=128 " \
+        f"--policies-dir {tmp_path}"
     assert recorded["command"] == cmd1 and recorded["commands"] == [cmd1, cmd2]  # the history is kept
 
 
@@ -112,7 +115,7 @@ def test_scripted_init_clones_the_controller(tmp_path, capsys):
     from cranebench.demonstrations import collect
 
     config = TrainConfig(name="di", steps=256, init="scripted", demo_episodes=8, bc_epochs=40,
-                         start_lesson=41, value_warmup_rollouts=2, eval_episodes=1, **{**TINY, "net_arch": (64, 64)})
+                         start_lesson=41, value_warmup_rollouts=2, **{**TINY, "net_arch": (64, 64), "eval_episodes": 1})
     run = train(config, policies_dir=tmp_path)
     out = capsys.readouterr().out
     assert "demonstrations: 8/8 episodes" in out and "behaviour cloning: 40/40 epochs, mse" in out
@@ -226,3 +229,30 @@ def test_a_training_time_limit_truncates_episodes_and_logs_them_as_timeouts():
     stats.locals = {"dones": dones, "infos": infos}
     stats._on_step()
     assert progress.rate_of("timeout") == 1.0
+
+
+def test_every_shipped_policy_and_committed_run_reproduces_from_its_config_json(monkeypatch):
+    """`reproduce` in a run's config.json is the `cranebench train` command that trains exactly its
+    settings and step count with today's defaults (a default that changes changes the command)."""
+    import shlex
+    from pathlib import Path
+
+    import cranebench.training as training
+    from cranebench.policies import PACKAGE_POLICIES_DIR
+    from cranebench.training import reproduce_command, saved_config
+
+    seen = []
+    monkeypatch.setattr(training, "train", lambda config, **kw: seen.append(config) or Path("run"))
+    checkpoints = PACKAGE_POLICIES_DIR.parent / "checkpoints"
+    folders = sorted(PACKAGE_POLICIES_DIR.glob("*/config.json")) + sorted(checkpoints.glob("T-seed*/config.json"))
+    assert len(folders) >= 11
+    for path in folders:
+        recorded = json.loads(path.read_text())
+        result = runner.invoke(app, shlex.split(recorded["reproduce"])[1:])
+        assert result.exit_code == 0, (path, result.output)
+        assert seen[-1] == dataclasses.replace(saved_config(path.parent), tensorboard=""), path
+    # The defaults are the from-scratch recipe: a run of them needs no setting but its name and seed.
+    assert reproduce_command(TrainConfig(name="T", seed=2)) == (
+        "cranebench train --name T --seed 2 --steps 17500000 --policies-dir checkpoints")
+    assert runner.invoke(app, ["train", "--name", "T", "--seed", "2"]).exit_code == 0
+    assert seen[-1] == TrainConfig(name="T", seed=2)
