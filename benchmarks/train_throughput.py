@@ -8,6 +8,7 @@ what that split allows on 2 cores at best: 2 / (env time + learner time) per age
 of a perfect overlap of env and learner over both cores.
 
     python benchmarks/train_throughput.py [--steps 81920] [--envs 16] [--vec-env dummy batched shared subproc]
+                                          [--update-threads 1 2] [--rounds 1]
 
 Every other setting is `cranebench train`'s default (16 envs x 512 decisions per rollout, batches
 of 1,024, 5 epochs; `--envs` keeps the rollout's 8,192 decisions); no checkpoint evaluation.
@@ -127,7 +128,10 @@ def ours(config: TrainConfig) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=81_920)
-    parser.add_argument("--vec-env", nargs="+", default=["dummy", "batched", "shared"])
+    parser.add_argument("--rounds", type=int, default=1, help="rounds of every variant, interleaved, each after its own ceiling")
+    parser.add_argument("--vec-env", nargs="+", default=["dummy", "shared"])
+    parser.add_argument("--update-threads", nargs="+", type=int, default=[1, 2],
+                        help="torch threads during PPO's update (the rollout keeps 1)")
     default = TrainConfig()
     rollout = default.n_envs * default.n_steps
     parser.add_argument("--envs", type=int, default=default.n_envs,
@@ -136,21 +140,32 @@ def main() -> None:
     n_steps = rollout // args.envs
     base = TrainConfig(name="bench", steps=args.steps, checkpoint_every=10**12, eval_episodes=0, n_envs=args.envs,
                        n_steps=n_steps)
-    print(f"{args.envs} envs x {n_steps} steps per rollout")
-    top = ceiling(base, args.steps)
-    print(f"SB3 PPO on a trivial env (ceiling):     {top:8.0f} agent steps/s")
-    for vec in args.vec_env:
-        from dataclasses import replace
+    print(f"{args.envs} envs x {n_steps} steps per rollout, {args.rounds} round(s), interleaved")
+    from dataclasses import replace
 
-        rate, env_share = ours(replace(base, vec_env=vec))
-        print(f"cranebench train, {vec:8s} vec env:    {rate:8.0f} agent steps/s  "
-              f"({rate / top:.2f} x ceiling; target >= 2,500 steps/s)")
-        if vec == "dummy":  # one process: the env's and the learner's times add up
-            t_env, t_learn = env_share / rate, (1.0 - env_share) / rate
-            print(f"  env step and reset: {env_share:.0%} of the wall time, {t_env * 1e6:.0f} us per agent step; "
-                  f"learner and the rest: {t_learn * 1e6:.0f} us")
-            print(f"  bound on 2 cores with perfect overlap, 2 / (env + learner): {2.0 / (t_env + t_learn):8.0f} agent steps/s; "
-                  f"with the env on 2 cores and no learner at all: {2.0 / t_env:8.0f}")
+    variants = [(vec, threads) for vec in args.vec_env for threads in args.update_threads]
+    ratios: dict = {v: [] for v in variants}
+    rates: dict = {v: [] for v in variants}
+    for r in range(args.rounds):
+        top = ceiling(base, args.steps)
+        print(f"round {r + 1}: SB3 PPO on a trivial env, 1 thread (ceiling): {top:8.0f} agent steps/s")
+        for vec, threads in variants:
+            rate, env_share = ours(replace(base, vec_env=vec, update_threads=threads))
+            rates[(vec, threads)].append(rate)
+            ratios[(vec, threads)].append(rate / top)
+            print(f"  cranebench train, {vec:8s} vec env, {threads} update threads: {rate:8.0f} agent steps/s  "
+                  f"({rate / top:.2f} x ceiling)")
+            if vec == "dummy":  # one process: the env's and the learner's times add up
+                t_env, t_learn = env_share / rate, (1.0 - env_share) / rate
+                print(f"    env step and reset: {env_share:.0%} of the wall time, {t_env * 1e6:.0f} us per agent step; "
+                      f"learner and the rest: {t_learn * 1e6:.0f} us; bound on 2 cores with perfect overlap, "
+                      f"2 / (env + learner): {2.0 / (t_env + t_learn):.0f}/s; env alone on 2 cores: {2.0 / t_env:.0f}/s")
+    print("median over rounds (target >= 2,500 agent steps/s):")
+    first = variants[0]
+    for v in variants:
+        rel = np.median(np.array(rates[v]) / np.array(rates[first]))
+        print(f"  {v[0]:8s} vec env, {v[1]} update threads: {np.median(rates[v]):8.0f} agent steps/s, "
+              f"{np.median(ratios[v]):.2f} x ceiling, {rel:.2f} x {first[0]} with {first[1]} thread(s)")
 
 
 if __name__ == "__main__":

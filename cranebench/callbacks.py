@@ -205,13 +205,42 @@ class ValueWarmupCallback(BaseCallback):
             p.requires_grad_(not hold)
 
 
+class UpdateThreadsCallback(BaseCallback):
+    """Torch threads by phase: 1 while the rollout steps the envs (the env workers then want every
+    core), `threads` during PPO's update, while the workers wait."""
+
+    def __init__(self, threads: int):
+        super().__init__()
+        self.threads = threads
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+
+    def _on_rollout_end(self) -> None:
+        import torch
+
+        torch.set_num_threads(self.threads)
+
+    def _on_training_end(self) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+
+
 def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, name: str, total_steps: int,
                        advance_success: float, window: int, checkpoint_every: int, save: Callable[[Any, Path, dict], None],
                        evaluate: Callable[[Any, Any], bool] | None = None,
-                       warmup_rollouts: int = 0, steps_per_rollout: int = 0) -> CallbackList:
+                       warmup_rollouts: int = 0, steps_per_rollout: int = 0, update_threads: int = 1) -> CallbackList:
     callbacks = [EpisodeStatsCallback(progress), CurriculumCallback(progress, advance_success, window),
                  CheckpointCallback(progress, run_dir, checkpoint_every, save, evaluate),
                  LogCallback(progress, log_path, name, total_steps)]
+    if update_threads > 1:
+        callbacks.append(UpdateThreadsCallback(update_threads))
     if warmup_rollouts:
         callbacks.append(ValueWarmupCallback(warmup_rollouts, steps_per_rollout))
     return CallbackList(callbacks)

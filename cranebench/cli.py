@@ -70,7 +70,7 @@ def train(
     envs: Annotated[Optional[int], typer.Option(help="Parallel environments \\[default: 16].")] = None,
     name: Annotated[Optional[str], typer.Option(help="Folder under --policies-dir (default: A, or E with --energy).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --policies-dir/NAME (--name is needed) from its checkpoint.")] = False,
-    vec_env: Annotated[Optional[str], typer.Option(help="'dummy' (one process), 'batched' (envs packed into --workers processes), 'shared' (as batched, arrays through shared memory) or 'subproc' (a process per env) \\[default: dummy].")] = None,
+    vec_env: Annotated[Optional[str], typer.Option(help="'shared' (envs packed into --workers processes, arrays through shared memory), 'batched' (as shared, arrays pickled), 'dummy' (one process) or 'subproc' (a process per env) \\[default: shared].")] = None,
     workers: Annotated[Optional[int], typer.Option(help="Processes of the batched and shared vec envs \\[default: 2].")] = None,
     policies_dir: Annotated[Path, typer.Option(help="Where policies are written.")] = Path("policies"),
     seeds: Annotated[Optional[str], typer.Option(help="Several runs, one per seed, e.g. 1,2,3: named NAME-seedS.")] = None,
@@ -86,6 +86,7 @@ def train(
     import dataclasses
 
     from cranebench.training import (
+        EXECUTION_SETTINGS,
         RunFinished,
         TrainConfig,
         config_with_overrides,
@@ -103,9 +104,17 @@ def train(
     run_name = name or ("E" if energy else "A")
     try:
         if resume:
-            config = saved_config(policies_dir / run_name)
-            config = dataclasses.replace(config, steps=steps if steps is not None else config.steps,
-                                         tensorboard=str(tensorboard) if tensorboard else config.tensorboard)
+            saved = saved_config(policies_dir / run_name)
+            changed = {"vec_env": vec_env, "workers": workers, "tensorboard": str(tensorboard) if tensorboard else None}
+            config = dataclasses.replace(saved, steps=steps if steps is not None else saved.steps,
+                                         **{k: v for k, v in changed.items() if v is not None})
+            config = config_with_overrides(config, config_file, set_ or [])
+            fixed = [f.name for f in dataclasses.fields(config) if f.name not in (*EXECUTION_SETTINGS, "steps")
+                     and getattr(config, f.name) != getattr(saved, f.name)]
+            if fixed or envs is not None or energy or seed:
+                what = ", ".join(fixed or ["--envs" if envs is not None else "--energy" if energy else "--seed"])
+                raise ValueError(f"--resume continues a run with the settings it was started with; it cannot change "
+                                 f"{what} (a resume may change {', '.join(EXECUTION_SETTINGS)} and --steps)")
         else:
             given = {"steps": steps, "n_envs": envs, "vec_env": vec_env, "workers": workers}
             config = TrainConfig(name=run_name, energy=energy, seed=seed,

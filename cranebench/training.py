@@ -129,9 +129,15 @@ class TrainConfig:
     # the best checkpoint so far is kept in `best/`. 0 episodes: off.
     eval_episodes: int = 20
     checkpoint_every: int = 1_000_000
-    vec_env: str = "dummy"  # "dummy" (one process), "batched" (envs packed into `workers` processes),
-    # "shared" (as batched, arrays through shared memory) or "subproc"
-    workers: int = 2  # processes of the batched vec env
+    # How a run executes (EXECUTION_SETTINGS: how fast, not what is trained; a resume may change
+    # them). The vec env: "shared" (the envs packed into `workers` processes, arrays through shared
+    # memory), "batched" (as shared, arrays pickled), "dummy" (one process) or "subproc" (a process
+    # per env); the worker kinds give the in-process trajectories (tests/test_vec_env.py).
+    vec_env: str = "shared"
+    workers: int = 2  # processes of the batched and shared vec envs
+    # Torch threads during PPO's update (the rollout's forward passes keep 1, beside the workers).
+    # 2 on 2 cores: the update 1.6x faster (`benchmarks/train_throughput.py`).
+    update_threads: int = 2
     device: str = "cpu"
     # A folder for TensorBoard event files of SB3's logger (under it, one folder per run name); "": none.
     # SB3's logger always writes sb3_log.csv in the run folder.
@@ -154,6 +160,7 @@ class TrainConfig:
             (self.vec_env in ("batched", "shared", "subproc", "dummy"),
              f"vec_env must be 'batched', 'shared', 'subproc' or 'dummy', got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
+            (self.update_threads > 0, f"update_threads must be positive, got {self.update_threads}"),
             (self.init in ("none", "scripted"), f"init must be 'none' or 'scripted', got {self.init!r}"),
             (self.demo_profile in PROFILES,
              f"demo_profile must be one of {', '.join(PROFILES)}, got {self.demo_profile!r}"),
@@ -301,7 +308,8 @@ def run_callbacks(config: TrainConfig, run_dir: Path, state: dict) -> tuple[Call
         advance_success=config.advance_success, window=config.advance_window,
         checkpoint_every=config.checkpoint_every, save=save_checkpoint,
         evaluate=evaluate if config.eval_episodes else None,
-        warmup_rollouts=config.value_warmup_rollouts, steps_per_rollout=config.n_steps * config.n_envs)
+        warmup_rollouts=config.value_warmup_rollouts, steps_per_rollout=config.n_steps * config.n_envs,
+        update_threads=config.update_threads)
     return callbacks, progress
 
 
@@ -426,6 +434,8 @@ def check_resumable(run_dir: Path, steps: int) -> None:
                           f"(pass --steps above {done:,} to train it further)")
 
 
+# The settings that decide how a run executes, not what it trains: a resume may change them.
+EXECUTION_SETTINGS = ("vec_env", "workers", "update_threads", "device", "tensorboard")
 # Options of `cranebench train` that set a field; every other field is set with --set FIELD=VALUE.
 _TRAIN_OPTIONS = {"name": "--name", "seed": "--seed", "steps": "--steps", "n_envs": "--envs",
                   "vec_env": "--vec-env", "workers": "--workers"}
@@ -491,7 +501,8 @@ def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool =
         commands = [*old.get("commands", [old.get("command")]), command]  # the history, the original first
         command = old.get("command", command)
         saved = saved_config(run_dir)
-        config = dataclasses.replace(saved, steps=config.steps, tensorboard=config.tensorboard or saved.tensorboard)
+        config = dataclasses.replace(saved, steps=config.steps, tensorboard=config.tensorboard or saved.tensorboard,
+                                     **{k: getattr(config, k) for k in EXECUTION_SETTINGS if k != "tensorboard"})
         state = json.loads((run_dir / STATE_FILE).read_text())
     else:
         if (run_dir / MODEL_FILE).exists():

@@ -146,6 +146,12 @@ def test_a_resume_never_writes_a_shipped_policy_and_a_finished_run_says_so(tmp_p
          f"{shipped / 'U'} is a finished run of 256 steps, at or beyond the 256 asked; nothing to do"),
         (["train", "--resume", "--name", "A", "--steps", "100", "--policies-dir", str(tmp_path / "user")], 0,
          "is a run of 256 steps, at or beyond the 100 asked; nothing to do"),
+        (["train", "--resume", "--name", "A", "--set", "learning_rate=0.1", "--policies-dir", str(tmp_path / "user")], 2,
+         "--resume continues a run with the settings it was started with; it cannot change learning_rate"),
+        (["train", "--resume", "--name", "A", "--envs", "4", "--policies-dir", str(tmp_path / "user")], 2,
+         "it cannot change --envs"),
+        (["train", "--resume", "--name", "A", "--vec-env", "dummy", "--set", "update_threads=1", "--steps", "100",
+          "--policies-dir", str(tmp_path / "user")], 0, "is a run of 256 steps, at or beyond the 100 asked"),
     ):
         result = runner.invoke(app, args)
         text = " ".join(result.output.split())

@@ -67,6 +67,7 @@ def test_checkpoint_and_resume_continue_steps_and_normalization(tmp_path):
     assert recorded["config"]["steps"] == 512
     assert recorded["reproduce"] == f"cranebench train --name r --seed 0 --steps 512 --envs 2 --set n_steps=64 " \
         f"--set batch_size=64 --set n_epochs=1 --set net_arch=32,32 --set eval_episodes=0 --set checkpoint_every=128 " \
+        f"--vec-env dummy " \
         f"--policies-dir {tmp_path}"
     assert recorded["command"] == cmd1 and recorded["commands"] == [cmd1, cmd2]  # the history is kept
 
@@ -256,3 +257,25 @@ def test_every_shipped_policy_and_committed_run_reproduces_from_its_config_json(
         "cranebench train --name T --seed 2 --steps 17500000 --policies-dir checkpoints")
     assert runner.invoke(app, ["train", "--name", "T", "--seed", "2"]).exit_code == 0
     assert seen[-1] == TrainConfig(name="T", seed=2)
+
+
+def test_the_update_runs_on_update_threads_and_the_rollout_on_one(tmp_path, monkeypatch):
+    import torch
+    from stable_baselines3 import PPO
+
+    seen = {"update": set(), "rollout": set()}
+    update, step = PPO.train, CraneGraspEnv.step
+
+    def timed_update(self):
+        seen["update"].add(torch.get_num_threads())
+        return update(self)
+
+    def timed_step(self, action):
+        seen["rollout"].add(torch.get_num_threads())
+        return step(self, action)
+
+    monkeypatch.setattr(PPO, "train", timed_update)
+    monkeypatch.setattr(CraneGraspEnv, "step", timed_step)
+    train(TrainConfig(name="threads", steps=256, update_threads=2, **TINY), policies_dir=tmp_path)
+    assert seen == {"update": {2}, "rollout": {1}}
+    assert torch.get_num_threads() == 1  # and back to 1 when training ends
