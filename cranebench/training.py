@@ -136,8 +136,9 @@ class TrainConfig:
     vec_env: str = "shared"
     workers: int = 2  # processes of the batched and shared vec envs
     # Torch threads during PPO's update (the rollout's forward passes keep 1, beside the workers).
-    # 2 on 2 cores: the update 1.6x faster (`benchmarks/train_throughput.py`).
-    update_threads: int = 2
+    # 2 make the update alone 1.6x faster on this 2-core machine, but a whole run no faster (0.77-1.04x
+    # of 1 thread with the shared vec env, `benchmarks/train_throughput.py`), so 1.
+    update_threads: int = 1
     device: str = "cpu"
     # A folder for TensorBoard event files of SB3's logger (under it, one folder per run name); "": none.
     # SB3's logger always writes sb3_log.csv in the run folder.
