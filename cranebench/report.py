@@ -681,6 +681,46 @@ def _run_info(run: Path) -> dict:
     return info
 
 
+CURRICULUM_MARKS = (1, 2, 3, 5, 10, 20, 30)  # lessons whose first step the curriculum table gives, and the last
+
+
+def _millions(steps: float, wall_s: float | None = None) -> str:
+    return f"{steps / 1e6:.2f}M" + (f" ({wall_s / 60:.0f} min)" if wall_s is not None and wall_s == wall_s else "")
+
+
+def curriculum_rows(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
+    """Per run through the curriculum: the agent steps (and wall time) of its first training step
+    at each of some lessons and at the last, and of its checkpoint evaluation's (full task,
+    deterministic) first success and first 50% and 90%; "-" for what the run has not reached."""
+    infos = [(Path(r), _run_info(Path(r))) for r in runs if (Path(r) / "train_log.csv").exists()]
+    infos = [(run, i) for run, i in infos if i["curriculum"] and len(i["log"])]
+    if not infos:
+        return [], []
+    last = max((i["n_lessons"] - 1) if i["n_lessons"] else int(i["log"]["lesson"].max()) for _, i in infos)
+    marks = [m for m in CURRICULUM_MARKS if m < last] + [last]
+    header = (["run", "steps trained"] + [f"lesson {m}" for m in marks]
+              + ["full task: first success", "50%", "90%", "best (episodes)"])
+    rows = []
+    for run, info in infos:
+        log = info["log"]
+        wall = log["wall_time_s"] if "wall_time_s" in log else pd.Series([float("nan")] * len(log))
+        row = [info["name"], _millions(float(log["steps"].iloc[-1]), float(wall.iloc[-1]))]
+        for m in marks:
+            hit = np.flatnonzero(log["lesson"].to_numpy() >= m)
+            row.append(_millions(float(log["steps"].iloc[hit[0]]), float(wall.iloc[hit[0]])) if len(hit) else "-")
+        ev = pd.read_csv(run / "eval_log.csv") if (run / "eval_log.csv").exists() else pd.DataFrame()
+        for level in (1e-9, 0.5, 0.9):
+            hit = ev[ev["success_rate"] >= level] if len(ev) else ev
+            row.append(_millions(float(hit["steps"].iloc[0]), float(hit["wall_time_s"].iloc[0])) if len(hit) else "-")
+        if len(ev):
+            best = ev.loc[ev["success_rate"].idxmax()]
+            row.append(f"{best['success_rate']:.0%} at {best['steps'] / 1e6:.2f}M ({int(best['episodes'])})")
+        else:
+            row.append("-")
+        rows.append(row)
+    return header, rows
+
+
 def fig_learning_panels(runs: list[Path], path: Path) -> list[dict]:
     """Learning curves of training run folders (each with train_log.csv), one panel per run:
     success rate against agent steps, with the lesson on a second axis for a run that went through
@@ -1199,6 +1239,12 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
                    + (f" Right axis: the curriculum lesson of {_names(curr)}." if curr else "")
                    + (f" {_names(flat)} had no curriculum (trained at one lesson throughout, as the panel says), so "
                       f"{'its panel shows' if len(flat) == 1 else 'their panels show'} success only." if flat else ""))
+    header, rows = curriculum_rows(runs)
+    if rows:
+        md += [_table(header, rows), "", f"Table {next(tables)}. The curriculum run by run: the agent steps (and wall "
+               "time) at which training first reached each lesson, and at which the checkpoint evaluation (the full "
+               "task, deterministic, its episodes in the last column) first had a success, 50% and 90%; "
+               "\"-\": not reached in the steps trained.", ""]
     if not runs:
         md += [f"No training logs (train_log.csv) for these policies in `{policies_dir}`.", ""]
 

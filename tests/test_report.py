@@ -403,6 +403,27 @@ def test_learning_curves_for_every_run_and_success_only_without_a_curriculum(tmp
     assert "A-seed1 and B had no curriculum" in caption and "success only" in caption
 
 
+def test_the_curriculum_table_gives_the_steps_to_each_lesson_and_to_full_task_success(tmp_path):
+    from cranebench.report import curriculum_rows
+
+    run = tmp_path / "T-seed1"
+    run.mkdir()
+    steps = np.arange(1, 41) * 1000
+    pd.DataFrame({"steps": steps, "wall_time_s": steps / 100.0, "success_rate": 0.5,
+                  "lesson": np.minimum(steps // 8000, 4)}).to_csv(run / "train_log.csv", index=False)
+    pd.DataFrame({"steps": [10000, 20000, 30000, 40000], "wall_time_s": [100, 200, 300, 400], "episodes": 20,
+                  "success_rate": [0.0, 0.2, 0.6, 0.55]}).to_csv(run / "eval_log.csv", index=False)
+    (run / "metadata.json").write_text(json.dumps({"n_lessons": 42}))
+    flat = tmp_path / "F"
+    flat.mkdir()
+    pd.DataFrame({"steps": steps, "success_rate": 0.5, "lesson": 41}).to_csv(flat / "train_log.csv", index=False)
+    header, rows = curriculum_rows([run, flat])
+    assert header[2:10] == ["lesson 1", "lesson 2", "lesson 3", "lesson 5", "lesson 10", "lesson 20", "lesson 30",
+                            "lesson 41"]
+    assert rows == [["T-seed1", "0.04M (7 min)", "0.01M (1 min)", "0.02M (3 min)", "0.02M (4 min)", "-", "-", "-",
+                     "-", "-", "0.02M (3 min)", "0.03M (5 min)", "-", "60% at 0.03M (20)"]]  # no row for F
+
+
 @pytest.fixture(scope="module")
 def seed_store(tmp_path_factory):
     """Recipe X with three training seeds (9, 8 and 10 of 10 nominal successes, and a slope run each),
