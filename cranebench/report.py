@@ -532,8 +532,8 @@ def _plt():
     return plt
 
 
-def _finish(fig, path: Path) -> bool:
-    fig.tight_layout()
+def _finish(fig, path: Path, rect: tuple = (0, 0, 1, 1)) -> bool:
+    fig.tight_layout(rect=rect)
     fig.savefig(path, dpi=FIGURE_DPI)
     _plt().close(fig)
     return True
@@ -574,10 +574,11 @@ def fig_energy(evals: list[Evaluation], path: Path) -> bool:
 
 
 def fig_energy_conditions(evals: list[Evaluation], path: Path, policies: list[str] | None = None) -> bool:
-    """Empirical CDFs of the energy of successful cycles, one panel per policy, one line per
-    condition (nominal in black), on a common energy axis."""
+    """Empirical CDFs of the energy of successful cycles, one panel per policy, one line per paper
+    condition (nominal in black; sweeps, designs and worst cases have their own sections), on a
+    common energy axis, with one legend for all panels."""
     plt = _plt()
-    chosen = [e for e in cells(evals) if policies is None or e.policy in policies]
+    chosen = [e for e in cells(evals) if (policies is None or e.policy in policies) and e.label in PAPER_ORDER]
     names = sorted({e.policy for e in chosen if e.records["success"].any()})
     if not names or len({e.condition for e in chosen}) < 2:
         return False
@@ -585,28 +586,33 @@ def fig_energy_conditions(evals: list[Evaluation], path: Path, policies: list[st
     color = {key: ("k" if key == "nominal" else f"C{i % 10}") for i, (key, _) in enumerate(conditions)}
     ncols = min(len(names), 3)
     nrows = math.ceil(len(names) / ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(2.7 * ncols + 0.6, 2.5 * nrows + 0.4), sharex=True,
+    fig, axes = plt.subplots(nrows, ncols, figsize=(2.7 * ncols + 0.6, 2.3 * nrows + 0.9), sharex=True,
                              sharey=True, squeeze=False)
     for ax, name in zip(axes.flat, names):
+        counts = []
         for e in (e for e in chosen if e.policy == name):
             v = np.sort(_energies(e))
+            counts.append(f"{e.label} {len(v)}")
             if len(v):
                 ax.step(np.r_[v[0], v], np.r_[0.0, np.arange(1, len(v) + 1) / len(v)], where="post",
-                        color=color[e.condition], lw=1.6 if e.condition == "nominal" else 1.0,
-                        label=f"{e.label} ({len(v)})")
-            else:
-                ax.plot([], [], " ", label=f"{e.label}: no successes")
+                        color=color[e.condition], lw=1.6 if e.condition == "nominal" else 1.0)
         ax.set_title(name, fontsize=9)
         ax.set_ylim(0, 1.02)
+        ax.set_xscale("log")  # energy policies' 2-3 kJ and the others' 10-15 kJ, and the tails, on one axis
         ax.tick_params(labelsize=7)
-        ax.legend(fontsize=6, loc="lower right")
+        ax.text(0.98, 0.03, "successful cycles:\n" + "\n".join(counts), transform=ax.transAxes, fontsize=5,
+                ha="right", va="bottom")
     for ax in axes.flat[len(names):]:
         ax.set_visible(False)
     for ax in axes[-1]:
-        ax.set_xlabel("q1-q4 energy (kJ)", fontsize=8)
+        ax.set_xlabel("q1-q4 energy (kJ, log scale)", fontsize=8)
     for ax in axes[:, 0]:
         ax.set_ylabel("fraction of successful cycles", fontsize=8)
-    return _finish(fig, path)
+    handles = [plt.Line2D([], [], color=color[key], lw=1.6 if key == "nominal" else 1.0) for key, _ in conditions]
+    fig.legend(handles, [label for _, label in conditions], loc="lower center", ncol=min(len(conditions), 4),
+               fontsize=7, frameon=False, bbox_to_anchor=(0.5, 0.0))
+    legend_rows = math.ceil(len(conditions) / 4)
+    return _finish(fig, path, rect=(0, 0.16 * legend_rows / (2.3 * nrows + 0.9), 1, 1))
 
 
 def fig_tip_profiles(evals: list[Evaluation], path: Path, policies: list[str] | None = None, cycles: int = 5) -> bool:
@@ -828,7 +834,9 @@ def fig_failure_map(evals: list[Evaluation], path: Path, policies: list[str] | N
     handles = [plt.Line2D([], [], ls="", marker="o", color="0.75", ms=3, label="success")]
     handles += [plt.Line2D([], [], ls="", marker=m, color=c, ms=5, label=t) for t, (c, m) in styles.items()]
     fig.tight_layout(rect=(0, 0.06 if len(rows) > 1 else 0.12, 1, 1))
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 5), fontsize=7, frameon=False)
+    # A column of panels is about 2 inches wide: two legend entries fit under each.
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 5, 2 * len(names)), fontsize=7,
+               frameon=False)
     fig.savefig(path, dpi=FIGURE_DPI)
     plt.close(fig)
     return True
@@ -1191,11 +1199,12 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
         name = _numbered("energy_conditions", k)
         if chunk and fig_energy_conditions(evals, figs / name, chunk):
             none = [f"{e.policy} under {e.label}" for e in cells(evals)
-                    if e.policy in chunk and not e.records["success"].any()]
+                    if e.policy in chunk and e.label in PAPER_ORDER and not e.records["success"].any()]
             figure(3, name, "Energy distributions per condition",
                    f"Empirical CDFs of the energy (q1-q4, up to grasp initiation) of the successful cycles of "
-                   f"{_names(chunk)} under every stored condition, one panel per policy on a common energy axis; "
-                   "black: nominal; in brackets: successful cycles."
+                   f"{_names(chunk)} nominal and under each of the paper's conditions that the store holds, one "
+                   "panel per policy on a common, logarithmic energy axis; black: nominal; in each panel the count of "
+                   "successful cycles per condition."
                    + (f" No successful cycle: {_names(none)}." if none else ""))
 
     md += ["## 4. Boom-tip profiles (paper Fig. 4)", ""]
