@@ -1,12 +1,14 @@
 """Maintainers' step: ship a finished training run as a policy folder.
 
-    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies]
+    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies] [--unfinished]
 
 Copies the run's best checkpoint (`best/`: the highest deterministic success over the checkpoint
 evaluation's episodes, ties broken by the shorter cycle, or by the lower energy for an energy run)
 with the run's logs and config into `policies/NAME`, and records in its `metadata.json` which
 checkpoint was chosen (`steps`, of `run_steps`) and how (`selected`). The run folder itself stays
 as it is, so `cranebench train --resume --name NAME --policies-dir checkpoints` continues it.
+`--unfinished` ships a stopped run's best checkpoint so far (its metadata then says how many of
+its steps it had trained, and that the run goes on).
 No `cranebench` command writes `policies/`; this script is how a policy gets there.
 """
 
@@ -34,11 +36,13 @@ LOGS = (CONFIG_FILE, DEMO_FILE, EVAL_FILE, SB3_LOG_FILE, LOG_FILE)
 WEIGHTS = (MODEL_FILE, NORM_FILE, STATE_FILE)
 
 
-def ship(name: str, runs: Path, to: Path) -> dict:
+def ship(name: str, runs: Path, to: Path, unfinished: bool = False) -> dict:
     run, dst = runs / name, to / name
     meta = json.loads((run / META_FILE).read_text())
-    if not meta.get("finished"):
-        raise SystemExit(f"{run} has not finished (metadata.json says finished: false); resume it first")
+    if not meta.get("finished") and not unfinished:
+        raise SystemExit(f"{run} has not finished (metadata.json says finished: false); resume it first, "
+                         "or pass --unfinished to ship its best checkpoint so far")
+    planned = json.loads((run / CONFIG_FILE).read_text())["config"]["steps"]
     chosen = json.loads((run / STATE_FILE).read_text())["best_eval"]
     if dst.exists():
         shutil.rmtree(dst)
@@ -49,11 +53,13 @@ def ship(name: str, runs: Path, to: Path) -> dict:
     for f in WEIGHTS:
         shutil.copy2(run / BEST_DIR / f, dst / f)
     tie = "lower energy" if meta.get("energy") else "shorter cycle time"
+    so_far = "" if meta.get("finished") else (f" trained so far (the run, of {planned:,} steps, was stopped there "
+                                                f"and goes on in {run})")
     meta.update({
-        "run_steps": meta["steps"], "steps": chosen["steps"],
+        "run_steps": meta["steps"], "steps": chosen["steps"], "planned_steps": planned,
         "selected": (f"the run's best checkpoint (best/): highest deterministic success over the checkpoint "
                      f"evaluation's {chosen.get('episodes', '?')} episodes, ties broken by {tie}; chosen at "
-                     f"{chosen['steps']:,} of {meta['steps']:,} steps"),
+                     f"{chosen['steps']:,} of {meta['steps']:,} steps{so_far}"),
         "selected_eval": {k: chosen[k] for k in ("success_rate", "mean_cycle_time_s", "mean_energy_J") if k in chosen},
     })
     (dst / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
@@ -65,8 +71,9 @@ def main() -> None:
     parser.add_argument("name")
     parser.add_argument("--runs", type=Path, default=Path("checkpoints"))
     parser.add_argument("--to", type=Path, default=Path("policies"))
+    parser.add_argument("--unfinished", action="store_true", help="ship a stopped run's best checkpoint so far")
     args = parser.parse_args()
-    meta = ship(args.name, args.runs, args.to)
+    meta = ship(args.name, args.runs, args.to, args.unfinished)
     print(f"{args.to / args.name}: {meta['selected']}")
 
 

@@ -1,0 +1,47 @@
+"""scripts/ship_policy.py: a run's best checkpoint becomes a policy folder, its logs beside it."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ship_policy.py"
+
+
+def _ship_module():
+    spec = importlib.util.spec_from_file_location("ship_policy", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(root: Path, finished: bool) -> Path:
+    run = root / "T-seed1"
+    (run / "best").mkdir(parents=True)
+    for f in ("model.zip", "vecnormalize.pkl"):
+        (run / f).write_bytes(b"latest")
+        (run / "best" / f).write_bytes(b"best")
+    best = {"key": [0.9, -5.0], "steps": 4_000_000, "episodes": 20, "success_rate": 0.9, "mean_cycle_time_s": 5.0,
+            "mean_energy_J": 7000.0}
+    (run / "best" / "checkpoint.json").write_text(json.dumps({"steps": 4_000_000, "best_eval": best}))
+    (run / "checkpoint.json").write_text(json.dumps({"steps": 6_000_000, "best_eval": best}))
+    (run / "metadata.json").write_text(json.dumps({"steps": 6_000_000, "finished": finished, "energy": False}))
+    (run / "config.json").write_text(json.dumps({"config": {"steps": 17_500_000}}))
+    (run / "train_log.csv").write_text("steps\n8192\n")
+    return run
+
+
+def test_a_stopped_run_ships_only_when_asked_and_says_it_goes_on(tmp_path):
+    ship = _ship_module().ship
+    run = _run(tmp_path / "runs", finished=False)
+    with pytest.raises(SystemExit, match="has not finished .* pass --unfinished"):
+        ship("T-seed1", tmp_path / "runs", tmp_path / "policies")
+    assert not (tmp_path / "policies").exists()
+    meta = ship("T-seed1", tmp_path / "runs", tmp_path / "policies", unfinished=True)
+    dst = tmp_path / "policies" / "T-seed1"
+    assert (dst / "model.zip").read_bytes() == b"best" and (dst / "train_log.csv").exists()
+    assert (meta["steps"], meta["run_steps"], meta["planned_steps"]) == (4_000_000, 6_000_000, 17_500_000)
+    assert "chosen at 4,000,000 of 6,000,000 steps trained so far (the run, of 17,500,000 steps" in meta["selected"]
+    assert json.loads((dst / "metadata.json").read_text()) == meta
+    assert (run / "model.zip").read_bytes() == b"latest"  # the run folder is left as it was
