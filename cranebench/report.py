@@ -1421,11 +1421,16 @@ def build_report(results: Path, out: Path, fmt: str = "all", reference: str = "A
     return written
 
 
+WIDE_TABLE_COLUMNS = 8  # a table of this many columns or more gets a landscape page in the PDF
+
 CSS = """
 @page { size: A4; margin: 14mm; }
+@page wide { size: A4 landscape; margin: 12mm; }
+div.wide { page: wide; break-before: page; break-after: page; }
+div.wide table { width: 100%; }
 body { font-family: sans-serif; font-size: 9pt; }
 table { border-collapse: collapse; margin: 6pt 0; font-size: 7.5pt; }
-th, td { border: 0.5pt solid #999; padding: 2pt 4pt; }
+th, td { border: 0.5pt solid #999; padding: 2pt 4pt; overflow-wrap: break-word; }
 img { max-width: 100%; max-height: 235mm; display: block; margin: 4pt auto 0 auto; }
 p.caption { font-size: 8pt; color: #333; margin-top: 2pt; }
 h1 { font-size: 16pt; } h2 { font-size: 12pt; margin-top: 12pt; }
@@ -1468,10 +1473,22 @@ def _html_body(markdown_text: str, base: Path | None = None) -> str:
     return re.sub(r'src="(figures/[^"]+\.png)"', sized, html)
 
 
+def _landscape_wide_tables(html: str) -> str:
+    """Each table of WIDE_TABLE_COLUMNS columns or more, with the caption paragraph after it, in a
+    `div.wide` (a landscape page of its own in the PDF: on a portrait A4 page its right columns
+    were cut off)."""
+    def wrap(match: re.Match) -> str:
+        header = re.search(r"<tr>(.*?)</tr>", match.group(1), re.S)
+        columns = len(re.findall(r"<th", header.group(1))) if header else 0
+        return f'<div class="wide">{match.group(0)}</div>' if columns >= WIDE_TABLE_COLUMNS else match.group(0)
+
+    return re.sub(r"<table>(.*?)</table>\s*(<p>Table \d+\..*?</p>)?", wrap, html, flags=re.S)
+
+
 def write_pdf(markdown_text: str, path: Path, base: Path) -> Path:
     import weasyprint
 
-    body = _html_body(markdown_text, base)
+    body = _landscape_wide_tables(_html_body(markdown_text, base))
     doc = f"<html><head><meta charset='utf-8'><style>{CSS}</style></head><body>{body}</body></html>"
     weasyprint.HTML(string=doc, base_url=str(base)).write_pdf(str(path))
     return path

@@ -526,3 +526,19 @@ def test_input_probes_get_their_own_section_and_stay_out_of_the_condition_tables
     assert rows[1].startswith("| dq5") and "| 4/4 |" in rows[1] and "+0.0 pts" in rows[1]
     sensitivity = md[md.index("## 2. Sensitivity"):md.index("## 3.")]
     assert "observation-offset" not in sensitivity
+
+
+def test_the_pdf_puts_wide_tables_on_landscape_pages_with_their_captions():
+    """A table of 8 or more columns overflowed a portrait A4 page (its right columns cut off)."""
+    from cranebench.report import WIDE_TABLE_COLUMNS, _html_body, _landscape_wide_tables
+
+    def table(n, caption):
+        return ("| " + " | ".join(f"c{i}" for i in range(n)) + " |\n|" + "---|" * n + "\n| "
+                + " | ".join("x" * n) + f" |\n\n{caption}\n\n")
+
+    html = _landscape_wide_tables(_html_body(table(WIDE_TABLE_COLUMNS - 1, "Table 2. Narrow.")
+                                             + table(WIDE_TABLE_COLUMNS, "Table 3. Wide.")))
+    assert html.count('<div class="wide">') == 1
+    wide = html[html.index('<div class="wide">'):]
+    assert "<th>c7</th>" in wide and wide.rstrip().endswith("<p>Table 3. Wide.</p></div>")
+    assert "Table 2. Narrow." not in wide
