@@ -19,7 +19,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-POLICIES_DIR = Path("policies")
+POLICIES_DIR = Path("policies")  # the shipped policies (written only by scripts/ship_policy.py)
+RUNS_DIR = Path("runs")  # where `cranebench train` writes its runs unless told otherwise
 MODEL_FILE = "model.zip"
 NORM_FILE = "vecnormalize.pkl"
 CONFIG_FILE = "config.json"

@@ -72,7 +72,7 @@ def train(
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --policies-dir/NAME (--name is needed) from its checkpoint.")] = False,
     vec_env: Annotated[Optional[str], typer.Option(help="'shared' (envs packed into --workers processes, arrays through shared memory), 'batched' (as shared, arrays pickled), 'dummy' (one process) or 'subproc' (a process per env) \\[default: shared].")] = None,
     workers: Annotated[Optional[int], typer.Option(help="Processes of the batched and shared vec envs \\[default: 2].")] = None,
-    policies_dir: Annotated[Path, typer.Option(help="Where policies are written.")] = Path("policies"),
+    policies_dir: Annotated[Path, typer.Option(help="Where the run's folder is written (not the shipped policies/: scripts/ship_policy.py ships a run there).")] = Path("runs"),
     seeds: Annotated[Optional[str], typer.Option(help="Several runs, one per seed, e.g. 1,2,3: named NAME-seedS.")] = None,
     backend: Annotated[str, typer.Option(help="With --seeds: 'local' (in turn) or 'ray' (parallel tasks).")] = "local",
     address: Annotated[Optional[str], typer.Option(help="Ray cluster address (default: start or join a local one).")] = None,
@@ -96,6 +96,11 @@ def train(
 
     _check_seed(seed)
     _check_folder("--policies-dir", policies_dir)
+    from cranebench.policies import PACKAGE_POLICIES_DIR
+
+    if policies_dir.resolve() == PACKAGE_POLICIES_DIR.resolve():
+        _fail(f"--policies-dir {policies_dir} holds the shipped policies, which no command writes; train into runs/ "
+              "(the default) or another folder, and ship a finished run with scripts/ship_policy.py")
     if resume and name is None:
         _fail("--resume needs --name NAME, the run to continue (a folder under --policies-dir); "
               "a resume never defaults to a shipped policy")
@@ -576,6 +581,9 @@ def suite(
     _check_folder("--out", out)
     shipped = sorted(p.name for p in policies_dir.glob("*") if (p / "model.zip").exists()) if policies_dir.is_dir() else []
     policies = [str(policies_dir / name) for name in shipped] + ["scripted"]
+    console.print(f"suite: {', '.join(shipped + ['scripted'])} (from {policies_dir}/), {len(PAPER_PRESETS)} presets "
+                  f"x {episodes} episodes" + (f", sweeps x {sweep_episodes}" if sweep_episodes else ""),
+                  markup=False, highlight=False, soft_wrap=True)
     try:
         cells = [(() if preset == "nominal" else (preset,), episodes) for preset in PAPER_PRESETS]
         for sweep in SUITE_SWEEPS if sweep_episodes else ():

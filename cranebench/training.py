@@ -24,6 +24,7 @@ from cranebench.artifacts import (
     MODEL_FILE,
     NORM_FILE,
     POLICIES_DIR,
+    RUNS_DIR,
     SB3_LOG_FILE,
     STATE_FILE,
 )
@@ -44,7 +45,7 @@ if TYPE_CHECKING:
     from cranebench.env import CraneGraspEnv
 
 __all__ = ["TrainConfig", "train", "train_or_resume", "train_seeds", "make_vec_env", "BEST_DIR", "MODEL_FILE",
-           "NORM_FILE", "CONFIG_FILE", "LOG_FILE", "EVAL_FILE", "META_FILE", "STATE_FILE", "DEMO_FILE", "POLICIES_DIR"]
+           "NORM_FILE", "CONFIG_FILE", "LOG_FILE", "EVAL_FILE", "META_FILE", "STATE_FILE", "DEMO_FILE", "POLICIES_DIR", "RUNS_DIR"]
 
 EVAL_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_cycle_time_s", "mean_energy_J")
 LOG_COLUMNS = ("steps", "wall_time_s", "episodes", "success_rate", "mean_return", "lesson",
@@ -480,7 +481,7 @@ def saved_config(run_dir: Path) -> TrainConfig:
     return TrainConfig(**raw)
 
 
-def train(config: TrainConfig, policies_dir: Path = POLICIES_DIR, resume: bool = False,
+def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = False,
           command: str | None = None) -> Path:
     """Train (or resume) a policy into `policies_dir / config.name` and return that folder.
 
@@ -601,7 +602,7 @@ def _clone_scripted(config: TrainConfig, model, venv, lesson: int, run_dir: Path
     })
 
 
-def train_or_resume(config: TrainConfig, policies_dir: Path = POLICIES_DIR, command: str | None = None) -> Path:
+def train_or_resume(config: TrainConfig, policies_dir: Path = RUNS_DIR, command: str | None = None) -> Path:
     """Train `config`, or continue it from its checkpoint if one exists (a retried task resumes)."""
     resume = (Path(policies_dir) / config.name / STATE_FILE).exists()
     try:
@@ -610,7 +611,7 @@ def train_or_resume(config: TrainConfig, policies_dir: Path = POLICIES_DIR, comm
         return Path(policies_dir) / config.name
 
 
-def train_seeds(config: TrainConfig, seeds: list[int], policies_dir: Path = POLICIES_DIR, backend: str = "local",
+def train_seeds(config: TrainConfig, seeds: list[int], policies_dir: Path = RUNS_DIR, backend: str = "local",
                 address: str | None = None, command: str | None = None) -> list[Path]:
     """One run per seed, named `<name>-seed<S>`: in turn locally, or as parallel Ray tasks."""
     configs = [dataclasses.replace(config, seed=s, name=f"{config.name}-seed{s}") for s in seeds]

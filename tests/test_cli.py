@@ -136,14 +136,21 @@ def test_a_resume_never_writes_a_shipped_policy_and_a_finished_run_says_so(tmp_p
     def files():
         return {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file() and ".git" not in p.parts}
 
+    from cranebench.training import RunFinished, check_resumable
+
+    with pytest.raises(ValueError, match="is a policy shipped with the repository and a resume never writes it"):
+        check_resumable(shipped / "S", 512)  # the library refuses too, however it is called
+    with pytest.raises(RunFinished, match="is a finished run of 256 steps, at or beyond the 256 asked"):
+        check_resumable(shipped / "U", 256)  # an untracked run there is a user's
     before = files()
     for args, code, message in (
         (["train", "--resume", "--steps", "1", "--policies-dir", str(tmp_path / "user")], 2,
          "--resume needs --name NAME, the run to continue"),
         (["train", "--resume", "--name", "S", "--steps", "512", "--policies-dir", str(shipped)], 2,
-         f"{shipped / 'S'} is a policy shipped with the repository and a resume never writes it"),
-        (["train", "--resume", "--name", "U", "--policies-dir", str(shipped)], 0,
-         f"{shipped / 'U'} is a finished run of 256 steps, at or beyond the 256 asked; nothing to do"),
+         f"--policies-dir {shipped} holds the shipped policies, which no command writes; train into runs/"),
+        (["train", "--name", "N", "--steps", "512", "--policies-dir", str(shipped)], 2,
+         f"--policies-dir {shipped} holds the shipped policies, which no command writes"),
+        (["train", "--resume", "--name", "U", "--policies-dir", str(repo / "runs")], 2, "no training run to resume in"),
         (["train", "--resume", "--name", "A", "--steps", "100", "--policies-dir", str(tmp_path / "user")], 0,
          "is a run of 256 steps, at or beyond the 100 asked; nothing to do"),
         (["train", "--resume", "--name", "A", "--set", "learning_rate=0.1", "--policies-dir", str(tmp_path / "user")], 2,
