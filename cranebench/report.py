@@ -697,7 +697,9 @@ def _millions(steps: float, wall_s: float | None = None) -> str:
 def curriculum_rows(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
     """Per run through the curriculum: the agent steps (and wall time) of its first training step
     at each of some lessons and at the last, and of its checkpoint evaluation's (full task,
-    deterministic) first success and first 50% and 90%; "-" for what the run has not reached."""
+    deterministic) first success and first 50% and 90%, and its best evaluation (as training picks
+    `best/`: success, then the shorter cycle or, for an energy run, the lower energy); "-" for what
+    the run has not reached."""
     infos = [(Path(r), _run_info(Path(r))) for r in runs if (Path(r) / "train_log.csv").exists()]
     infos = [(run, i) for run, i in infos if i["curriculum"] and len(i["log"])]
     if not infos:
@@ -718,8 +720,10 @@ def curriculum_rows(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
         for level in (1e-9, 0.5, 0.9):
             hit = ev[ev["success_rate"] >= level] if len(ev) else ev
             row.append(_millions(float(hit["steps"].iloc[0]), float(hit["wall_time_s"].iloc[0])) if len(hit) else "-")
-        if len(ev):
-            best = ev.loc[ev["success_rate"].idxmax()]
+        if len(ev):  # the best as training chose it: success, then the shorter cycle (the lower energy)
+            tie = ev.get("mean_energy_J" if info["cfg"].get("energy") else "mean_cycle_time_s",
+                         pd.Series(0.0, index=ev.index))
+            best = ev.loc[(ev["success_rate"] * 1e9 - tie.where(ev["success_rate"] > 0, 0.0)).idxmax()]
             row.append(f"{best['success_rate']:.0%} at {best['steps'] / 1e6:.2f}M ({int(best['episodes'])})")
         else:
             row.append("-")

@@ -411,8 +411,9 @@ def test_the_curriculum_table_gives_the_steps_to_each_lesson_and_to_full_task_su
     steps = np.arange(1, 41) * 1000
     pd.DataFrame({"steps": steps, "wall_time_s": steps / 100.0, "success_rate": 0.5,
                   "lesson": np.minimum(steps // 8000, 4)}).to_csv(run / "train_log.csv", index=False)
-    pd.DataFrame({"steps": [10000, 20000, 30000, 40000], "wall_time_s": [100, 200, 300, 400], "episodes": 20,
-                  "success_rate": [0.0, 0.2, 0.6, 0.55]}).to_csv(run / "eval_log.csv", index=False)
+    pd.DataFrame({"steps": [10000, 20000, 30000, 40000, 50000], "wall_time_s": [100, 200, 300, 400, 500],
+                  "episodes": 20, "success_rate": [0.0, 0.2, 0.6, 0.55, 0.6],
+                  "mean_cycle_time_s": [0.0, 9.0, 6.0, 5.0, 5.5]}).to_csv(run / "eval_log.csv", index=False)
     (run / "metadata.json").write_text(json.dumps({"n_lessons": 42}))
     flat = tmp_path / "F"
     flat.mkdir()
@@ -421,7 +422,8 @@ def test_the_curriculum_table_gives_the_steps_to_each_lesson_and_to_full_task_su
     assert header[2:10] == ["lesson 1", "lesson 2", "lesson 3", "lesson 5", "lesson 10", "lesson 20", "lesson 30",
                             "lesson 41"]
     assert rows == [["T-seed1", "0.04M (7 min)", "0.01M (1 min)", "0.02M (3 min)", "0.02M (4 min)", "-", "-", "-",
-                     "-", "-", "0.02M (3 min)", "0.03M (5 min)", "-", "60% at 0.03M (20)"]]  # no row for F
+                     "-", "-", "0.02M (3 min)", "0.03M (5 min)", "-", "60% at 0.05M (20)"]]  # no row for F
+    # The best is the one training keeps in best/: the highest success, then the shorter cycle (5.5 s at 50k).
 
 
 @pytest.fixture(scope="module")
