@@ -43,7 +43,11 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False) -> dict:
         raise SystemExit(f"{run} has not finished (metadata.json says finished: false); resume it first, "
                          "or pass --unfinished to ship its best checkpoint so far")
     planned = json.loads((run / CONFIG_FILE).read_text())["config"]["steps"]
-    chosen = json.loads((run / STATE_FILE).read_text())["best_eval"]
+    state = json.loads((run / STATE_FILE).read_text())
+    if not meta.get("finished"):  # a run still going has written metadata.json only where it last stopped
+        meta.update({"steps": state["steps"], "episodes": state["episodes"], "wall_time_s": state["wall_time_s"],
+                     "final_lesson": state["lesson"]})
+    chosen = state["best_eval"]
     if dst.exists():
         shutil.rmtree(dst)
     dst.mkdir(parents=True)

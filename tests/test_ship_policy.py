@@ -25,8 +25,9 @@ def _run(root: Path, finished: bool) -> Path:
     best = {"key": [0.9, -5.0], "steps": 4_000_000, "episodes": 20, "success_rate": 0.9, "mean_cycle_time_s": 5.0,
             "mean_energy_J": 7000.0}
     (run / "best" / "checkpoint.json").write_text(json.dumps({"steps": 4_000_000, "best_eval": best}))
-    (run / "checkpoint.json").write_text(json.dumps({"steps": 6_000_000, "best_eval": best}))
-    (run / "metadata.json").write_text(json.dumps({"steps": 6_000_000, "finished": finished, "energy": False}))
+    (run / "checkpoint.json").write_text(json.dumps({"steps": 6_000_000, "episodes": 900, "lesson": 41,
+                                                    "wall_time_s": 3600.0, "best_eval": best}))
+    (run / "metadata.json").write_text(json.dumps({"steps": 2_000_000, "finished": finished, "energy": False}))  # stale
     (run / "config.json").write_text(json.dumps({"config": {"steps": 17_500_000}}))
     (run / "train_log.csv").write_text("steps\n8192\n")
     return run
