@@ -295,6 +295,9 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         if "run_steps" in meta:  # shipped from a checkpoint of a longer run (scripts/ship_policy.py)
             budget = (f"the best checkpoint at {meta['steps']:,} of a {meta['run_steps']:,}-step run "
                       f"({meta['wall_time_s'] / 60:.0f} min)")
+            if not meta.get("finished", True) and "planned_steps" in meta:
+                budget = (f"the best checkpoint at {meta['steps']:,} of the {meta['run_steps']:,} steps trained so "
+                          f"far ({meta['wall_time_s'] / 60:.0f} min) of a {meta['planned_steps']:,}-step run")
         lines.append(f"{name}: {start}; {reward}; seed {cfg.get('seed')}; {budget}")
     return lines
 
