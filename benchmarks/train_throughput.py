@@ -79,9 +79,10 @@ def ceiling(config: TrainConfig, steps: int) -> float:
     return _steady(clock.rows)
 
 
-def ours(config: TrainConfig) -> tuple[float, float]:
-    """Steady agent steps/s of `cranebench train`, and the share of its wall time spent inside the
-    vec env's step and reset (the env's work, timed on the run's own trajectory)."""
+def ours(config: TrainConfig) -> tuple[float, float, float]:
+    """Steady agent steps/s of `cranebench train`, and the shares of its wall time spent inside the
+    vec env's step and reset (the env's work, timed on the run's own trajectory) and inside PPO's
+    update."""
     import csv
 
     from stable_baselines3.common.vec_env import VecEnvWrapper
@@ -105,14 +106,23 @@ def ours(config: TrainConfig) -> tuple[float, float]:
             self.seconds += time.perf_counter() - t
             return out
 
+    from stable_baselines3 import PPO
+
     timed = []
     make = training.make_vec_env
+    update, update_seconds = PPO.train, [0.0]
+
+    def timed_update(self):
+        t = time.perf_counter()
+        update(self)
+        update_seconds[0] += time.perf_counter() - t
 
     def make_timed(config, lesson):
         timed.append(Timed(make(config, lesson)))
         return timed[-1]
 
     training.make_vec_env = make_timed
+    PPO.train = timed_update
     try:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
@@ -122,7 +132,8 @@ def ours(config: TrainConfig) -> tuple[float, float]:
                 rows = [(int(r["steps"]), float(r["wall_time_s"])) for r in csv.DictReader(f)]
     finally:
         training.make_vec_env = make
-    return _steady(rows), timed[0].seconds / total
+        PPO.train = update
+    return _steady(rows), timed[0].seconds / total, update_seconds[0] / total
 
 
 def main() -> None:
@@ -150,11 +161,12 @@ def main() -> None:
         top = ceiling(base, args.steps)
         print(f"round {r + 1}: SB3 PPO on a trivial env, 1 thread (ceiling): {top:8.0f} agent steps/s")
         for vec, threads in variants:
-            rate, env_share = ours(replace(base, vec_env=vec, update_threads=threads))
+            rate, env_share, update_share = ours(replace(base, vec_env=vec, update_threads=threads))
             rates[(vec, threads)].append(rate)
             ratios[(vec, threads)].append(rate / top)
             print(f"  cranebench train, {vec:8s} vec env, {threads} update threads: {rate:8.0f} agent steps/s  "
-                  f"({rate / top:.2f} x ceiling)")
+                  f"({rate / top:.2f} x ceiling); in the vec env {env_share / rate * 1e6:.0f} us, in PPO's update "
+                  f"{update_share / rate * 1e6:.0f} us per agent step")
             if vec == "dummy":  # one process: the env's and the learner's times add up
                 t_env, t_learn = env_share / rate, (1.0 - env_share) / rate
                 print(f"    env step and reset: {env_share:.0%} of the wall time, {t_env * 1e6:.0f} us per agent step; "
