@@ -188,7 +188,10 @@ def _conditions(evals: list[Evaluation]) -> list[tuple[str, str]]:
 
 
 def _chunks(items: list, n: int) -> list[list]:
-    return [items[i:i + n] for i in range(0, len(items), n)] or [[]]
+    """`items` in as few chunks of at most `n` as they need, of sizes as equal as may be (11 in
+    chunks of at most 9: 6 and 5, not 9 and 2)."""
+    size = math.ceil(len(items) / math.ceil(len(items) / n)) if items else n
+    return [items[i:i + size] for i in range(0, len(items), size)] or [[]]
 
 
 def _pct(x: float) -> str:

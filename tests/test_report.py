@@ -548,3 +548,11 @@ def test_the_pdf_puts_wide_tables_on_landscape_pages_with_their_captions():
     wide = html[html.index('<div class="wide">'):]
     assert "<th>c7</th>" in wide and wide.rstrip().endswith("<p>Table 3. Wide.</p></div>")
     assert "Table 2. Narrow." not in wide
+
+
+def test_figures_split_into_chunks_of_about_equal_size():
+    from cranebench.report import _chunks
+
+    assert [len(c) for c in _chunks(list(range(11)), 9)] == [6, 5]  # not 9 panels and then 2
+    assert [len(c) for c in _chunks(list(range(9)), 9)] == [9] and _chunks([], 6) == [[]]
+    assert sum(_chunks(list(range(13)), 6), []) == list(range(13))
