@@ -941,7 +941,8 @@ def fig_sweeps(evals: list[Evaluation], path: Path) -> bool:
             y = np.array([k / n for _, k, n in pts])
             lo, hi = np.array([wilson_interval(k, n) for _, k, n in pts]).T
             color = colors.get(policy)
-            ax.errorbar(x, y, yerr=[y - lo, hi - y], color=color, capsize=3, label=policy, marker="none")
+            ax.errorbar(x, y, yerr=np.clip([y - lo, hi - y], 0.0, None), color=color, capsize=3, label=policy,
+                        marker="none")
             usual_pt = np.array([n == usual for _, _, n in pts])
             ax.plot(x[usual_pt], y[usual_pt], "o", color=color)
             ax.plot(x[~usual_pt], y[~usual_pt], "o", mfc="white", color=color)

@@ -35,6 +35,16 @@ def test_wilson_hand_checked():
     assert all(np.isnan(wilson_interval(0, 0)))
 
 
+def test_wilson_contains_the_estimate_and_ends_exactly_at_0_and_1():
+    """A figure's error bars are estimate minus the ends; rounding once put the lower end 7e-18
+    above 0 of 50, a negative bar, and the suite's report crashed on it."""
+    for n in range(1, 201):
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
+        for k in range(n + 1):
+            lo, hi = wilson_interval(k, n)
+            assert lo <= k / n <= hi
+
+
 def test_paired_counts():
     a, b = _pairs(3, 2, 1, 4)
     assert paired_counts(a, b) == (3, 2, 1, 4)
