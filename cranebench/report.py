@@ -697,7 +697,7 @@ CURRICULUM_MARKS = (1, 2, 3, 5, 10, 20, 30)  # lessons whose first step the curr
 
 
 def _millions(steps: float, wall_s: float | None = None) -> str:
-    return f"{steps / 1e6:.2f}M" + (f" ({wall_s / 60:.0f} min)" if wall_s is not None and wall_s == wall_s else "")
+    return f"{steps / 1e6:.2f}M" + (f" ({wall_s / 60:.0f} min)" if wall_s is not None and not math.isnan(wall_s) else "")
 
 
 def curriculum_rows(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
@@ -727,9 +727,9 @@ def curriculum_rows(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
             hit = ev[ev["success_rate"] >= level] if len(ev) else ev
             row.append(_millions(float(hit["steps"].iloc[0]), float(hit["wall_time_s"].iloc[0])) if len(hit) else "-")
         if len(ev):  # the best as training chose it: success, then the shorter cycle (the lower energy)
-            tie = ev.get("mean_energy_J" if info["cfg"].get("energy") else "mean_cycle_time_s",
-                         pd.Series(0.0, index=ev.index))
-            best = ev.loc[(ev["success_rate"] * 1e9 - tie.where(ev["success_rate"] > 0, 0.0)).idxmax()]
+            tie = "mean_energy_J" if info["cfg"].get("energy") else "mean_cycle_time_s"
+            order = ["success_rate", tie] if tie in ev else ["success_rate"]
+            best = ev.sort_values(order, ascending=[False, True][:len(order)], kind="stable").iloc[0]
             row.append(f"{best['success_rate']:.0%} at {best['steps'] / 1e6:.2f}M ({int(best['episodes'])})")
         else:
             row.append("-")
