@@ -1,6 +1,6 @@
 """Maintainers' step: ship a finished training run as a policy folder.
 
-    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies] [--unfinished]
+    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies] [--unfinished] [--last]
 
 Copies the run's best checkpoint (`best/`: the highest deterministic success over the checkpoint
 evaluation's episodes, ties broken by the shorter cycle, or by the lower energy for an energy run)
@@ -8,7 +8,9 @@ with the run's logs and config into `policies/NAME`, and records in its `metadat
 checkpoint was chosen (`steps`, of `run_steps`) and how (`selected`). The run folder itself stays
 as it is, so `cranebench train --resume --name NAME --policies-dir checkpoints` continues it.
 `--unfinished` ships a stopped run's best checkpoint so far (its metadata then says how many of
-its steps it had trained, and that the run goes on).
+its steps it had trained, and that the run goes on). `--last` ships the run's last weights instead
+of its best checkpoint: for a run that trained its whole budget, the policy its command makes (the
+best checkpoint is chosen by a small evaluation, e.g. 20 episodes, which cannot tell 85% from 95%).
 No `cranebench` command writes `policies/`; this script is how a policy gets there.
 """
 
@@ -36,7 +38,7 @@ LOGS = (CONFIG_FILE, DEMO_FILE, EVAL_FILE, SB3_LOG_FILE, LOG_FILE)
 WEIGHTS = (MODEL_FILE, NORM_FILE, STATE_FILE)
 
 
-def ship(name: str, runs: Path, to: Path, unfinished: bool = False) -> dict:
+def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool = False) -> dict:
     run, dst = runs / name, to / name
     meta = json.loads((run / META_FILE).read_text())
     if not meta.get("finished") and not unfinished:
@@ -55,17 +57,23 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False) -> dict:
         if (run / f).exists():
             shutil.copy2(run / f, dst / f)
     for f in WEIGHTS:
-        shutil.copy2(run / BEST_DIR / f, dst / f)
+        shutil.copy2(run / f if last else run / BEST_DIR / f, dst / f)
     tie = "lower energy" if meta.get("energy") else "shorter cycle time"
     so_far = "" if meta.get("finished") else (f" trained so far (the run, of {planned:,} steps, was stopped there "
                                                 f"and goes on in {run})")
-    meta.update({
-        "run_steps": meta["steps"], "steps": chosen["steps"], "planned_steps": planned,
-        "selected": (f"the run's best checkpoint (best/): highest deterministic success over the checkpoint "
-                     f"evaluation's {chosen.get('episodes', '?')} episodes, ties broken by {tie}; chosen at "
-                     f"{chosen['steps']:,} of {meta['steps']:,} steps{so_far}"),
-        "selected_eval": {k: chosen[k] for k in ("success_rate", "mean_cycle_time_s", "mean_energy_J") if k in chosen},
-    })
+    best = (f"the run's best checkpoint (best/): highest deterministic success over the checkpoint "
+            f"evaluation's {chosen.get('episodes', '?')} episodes, ties broken by {tie}")
+    if last:
+        meta.update({"run_steps": meta["steps"], "planned_steps": planned,
+                     "selected": (f"the run's last weights, at {meta['steps']:,} steps{so_far}; not {best}, "
+                                  f"which chose {chosen['steps']:,} steps"),
+                     "selected_eval": {}})
+    else:
+        meta.update({
+            "run_steps": meta["steps"], "steps": chosen["steps"], "planned_steps": planned,
+            "selected": f"{best}; chosen at {chosen['steps']:,} of {meta['steps']:,} steps{so_far}",
+            "selected_eval": {k: chosen[k] for k in ("success_rate", "mean_cycle_time_s", "mean_energy_J") if k in chosen},
+        })
     (dst / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     return meta
 
@@ -76,8 +84,9 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, default=Path("checkpoints"))
     parser.add_argument("--to", type=Path, default=Path("policies"))
     parser.add_argument("--unfinished", action="store_true", help="ship a stopped run's best checkpoint so far")
+    parser.add_argument("--last", action="store_true", help="ship the run's last weights, not its best checkpoint")
     args = parser.parse_args()
-    meta = ship(args.name, args.runs, args.to, args.unfinished)
+    meta = ship(args.name, args.runs, args.to, args.unfinished, args.last)
     print(f"{args.to / args.name}: {meta['selected']}")
 
 

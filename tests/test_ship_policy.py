@@ -46,3 +46,16 @@ def test_a_stopped_run_ships_only_when_asked_and_says_it_goes_on(tmp_path):
     assert "chosen at 4,000,000 of 6,000,000 steps trained so far (the run, of 17,500,000 steps" in meta["selected"]
     assert json.loads((dst / "metadata.json").read_text()) == meta
     assert (run / "model.zip").read_bytes() == b"latest"  # the run folder is left as it was
+
+
+def test_last_ships_the_runs_final_weights_and_names_the_best_it_passed_over(tmp_path):
+    ship = _ship_module().ship
+    run = _run(tmp_path / "runs", finished=True)
+    (run / "metadata.json").write_text(json.dumps({"steps": 6_000_000, "finished": True, "energy": False}))
+    meta = ship("T-seed1", tmp_path / "runs", tmp_path / "policies", last=True)
+    dst = tmp_path / "policies" / "T-seed1"
+    assert (dst / "model.zip").read_bytes() == b"latest" and (dst / "vecnormalize.pkl").read_bytes() == b"latest"
+    assert json.loads((dst / "checkpoint.json").read_text())["steps"] == 6_000_000
+    assert (meta["steps"], meta["run_steps"], meta["planned_steps"]) == (6_000_000, 6_000_000, 17_500_000)
+    assert meta["selected"].startswith("the run's last weights, at 6,000,000 steps; not the run's best checkpoint")
+    assert "which chose 4,000,000 steps" in meta["selected"] and meta["selected_eval"] == {}
