@@ -224,12 +224,14 @@ def _session_processes(sid: int) -> int:
 @pytest.mark.parametrize("processes", [3, 4, 5])  # forkserver starting, first worker, both (with the tracker)
 def test_ctrl_c_at_the_start_of_an_eval_prints_no_worker_traceback(tmp_path, processes):
     """Ctrl-C reaches the whole process group, helpers and workers included, while they start."""
-    cmd = [sys.executable, "-m", "cranebench.cli", "eval", "scripted", "--episodes", "40", "--workers", "2",
+    # 400 episodes: long enough that the workers are all up before it ends, even on a loaded machine
+    cmd = [sys.executable, "-m", "cranebench.cli", "eval", "scripted", "--episodes", "400", "--workers", "2",
            "--batch", "1", "--results", str(tmp_path / "results")]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 60
     while time.time() < deadline and _session_processes(proc.pid) < processes:
         time.sleep(0.005)
+    assert proc.poll() is None, f"the eval ended before {processes} processes were up"
     os.killpg(proc.pid, signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
