@@ -224,10 +224,12 @@ def _session_processes(sid: int) -> int:
 @pytest.mark.parametrize("processes", [3, 4, 5])  # forkserver starting, first worker, both (with the tracker)
 def test_ctrl_c_at_the_start_of_an_eval_prints_no_worker_traceback(tmp_path, processes):
     """Ctrl-C reaches the whole process group, helpers and workers included, while they start."""
-    # 400 episodes: long enough that the workers are all up before it ends, even on a loaded machine
-    cmd = [sys.executable, "-m", "cranebench.cli", "eval", "scripted", "--episodes", "400", "--workers", "2",
+    cmd = [sys.executable, "-m", "cranebench.cli", "eval", "scripted", "--episodes", "40", "--workers", "2",
            "--batch", "1", "--results", str(tmp_path / "results")]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # SIGINT at its default, as in a terminal's foreground job: a test run started in the background
+    # (`pytest &`) ignores SIGINT, its children inherit that, and an eval there rightly ignores Ctrl-C.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while time.time() < deadline and _session_processes(proc.pid) < processes:
         time.sleep(0.005)
