@@ -296,11 +296,12 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         budget = (f"{meta['steps']:,} PPO steps in {meta['wall_time_s'] / 60:.0f} min"
                   if "steps" in meta and "wall_time_s" in meta else "no metadata")
         if "run_steps" in meta:  # shipped from a checkpoint of a longer run (scripts/ship_policy.py)
-            budget = (f"the best checkpoint at {meta['steps']:,} of a {meta['run_steps']:,}-step run "
-                      f"({meta['wall_time_s'] / 60:.0f} min)")
             if not meta.get("finished", True) and "planned_steps" in meta:
                 budget = (f"the best checkpoint at {meta['steps']:,} of the {meta['run_steps']:,} steps trained so "
                           f"far ({meta['wall_time_s'] / 60:.0f} min) of a {meta['planned_steps']:,}-step run")
+            else:
+                budget = (f"the best checkpoint at {meta['steps']:,} of a {meta['run_steps']:,}-step run "
+                          f"({meta['wall_time_s'] / 60:.0f} min)")
         lines.append(f"{name}: {start}; {reward}; seed {cfg.get('seed')}; {budget}")
     return lines
 
@@ -941,8 +942,7 @@ def fig_sweeps(evals: list[Evaluation], path: Path) -> bool:
             y = np.array([k / n for _, k, n in pts])
             lo, hi = np.array([wilson_interval(k, n) for _, k, n in pts]).T
             color = colors.get(policy)
-            ax.errorbar(x, y, yerr=np.clip([y - lo, hi - y], 0.0, None), color=color, capsize=3, label=policy,
-                        marker="none")
+            ax.errorbar(x, y, yerr=[y - lo, hi - y], color=color, capsize=3, label=policy, marker="none")
             usual_pt = np.array([n == usual for _, _, n in pts])
             ax.plot(x[usual_pt], y[usual_pt], "o", color=color)
             ax.plot(x[~usual_pt], y[~usual_pt], "o", mfc="white", color=color)

@@ -16,8 +16,8 @@ curve over [-R, R]; the script prints it for R = 1 and 2 log radii (`position-no
 to set beside the preset's measured success. It describes the controller measured, not every
 controller: one that felt for the log through its actuator forces could do better.
 
-A POLICY is a name from `policies/` or a folder holding `model.zip` and `vecnormalize.pkl`; its
-mean action is used, as in `cranebench eval`.
+A POLICY is what `cranebench eval` takes (a name from `policies/`, or a folder holding `model.zip`
+and `vecnormalize.pkl`), acted on by the same actor, its mean action.
 """
 
 from __future__ import annotations
@@ -25,8 +25,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import pickle
-from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -52,19 +50,11 @@ class LogFrameOffset(Perturbation):
 
 
 def _actor(name: str):
-    from cranebench.controllers import ScriptedController
-    from cranebench.episodes import ControllerActor, ModelActor
+    """The actor `cranebench eval` runs for `name`, on one env slot."""
+    from cranebench.episodes import SlotActor
+    from cranebench.policies import BatchActor, resolve
 
-    if name == "scripted":
-        return ControllerActor(ScriptedController())
-    import torch
-    from stable_baselines3 import PPO
-
-    torch.set_num_threads(1)
-    folder = Path(name) if Path(name, "model.zip").exists() else Path("policies", name)
-    model = PPO.load(folder / "model.zip", device="cpu")
-    with open(folder / "vecnormalize.pkl", "rb") as f:
-        return ModelActor(model, pickle.load(f))
+    return SlotActor(BatchActor(resolve(name)))
 
 
 def predicted_success(rates: dict[tuple[str, float], float], radius_m: float) -> float:
@@ -110,8 +100,11 @@ def main() -> None:
             rates[(axis, value)] = wins / args.episodes
             print(f"  {axis:6s} {value:+.3f} m: {wins:3d}/{args.episodes} ({100 * wins / args.episodes:.0f}%)", flush=True)
         for k in (1, 2):
-            print(f"  from the vertical offsets alone, under position-noise of {k} radi{'us' if k == 1 else 'i'}: "
-                  f"{predicted_success(rates, k * LOG_RADIUS_M):.1%} expected")
+            what = f"  from the vertical offsets alone, under position-noise of {k} radi{'us' if k == 1 else 'i'}"
+            try:
+                print(f"{what}: {predicted_success(rates, k * LOG_RADIUS_M):.1%} expected")
+            except ValueError as exc:  # the --up offsets do not span this radius
+                print(f"{what}: not predicted ({exc})")
 
 if __name__ == "__main__":
     main()
