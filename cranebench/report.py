@@ -296,7 +296,9 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         budget = (f"{meta['steps']:,} PPO steps in {meta['wall_time_s'] / 60:.0f} min"
                   if "steps" in meta and "wall_time_s" in meta else "no metadata")
         if "run_steps" in meta:  # shipped from a checkpoint of a longer run (scripts/ship_policy.py)
-            if not meta.get("finished", True) and "planned_steps" in meta:
+            if meta.get("checkpoint") == "last":  # scripts/ship_policy.py --last
+                budget = f"the last weights of a {meta['run_steps']:,}-step run ({meta['wall_time_s'] / 60:.0f} min)"
+            elif not meta.get("finished", True) and "planned_steps" in meta:
                 budget = (f"the best checkpoint at {meta['steps']:,} of the {meta['run_steps']:,} steps trained so "
                           f"far ({meta['wall_time_s'] / 60:.0f} min) of a {meta['planned_steps']:,}-step run")
             else:

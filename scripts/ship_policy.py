@@ -64,13 +64,13 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
     best = (f"the run's best checkpoint (best/): highest deterministic success over the checkpoint "
             f"evaluation's {chosen.get('episodes', '?')} episodes, ties broken by {tie}")
     if last:
-        meta.update({"run_steps": meta["steps"], "planned_steps": planned,
+        meta.update({"run_steps": meta["steps"], "planned_steps": planned, "checkpoint": "last",
                      "selected": (f"the run's last weights, at {meta['steps']:,} steps{so_far}; not {best}, "
                                   f"which chose {chosen['steps']:,} steps"),
                      "selected_eval": {}})
     else:
         meta.update({
-            "run_steps": meta["steps"], "steps": chosen["steps"], "planned_steps": planned,
+            "run_steps": meta["steps"], "steps": chosen["steps"], "planned_steps": planned, "checkpoint": "best",
             "selected": f"{best}; chosen at {chosen['steps']:,} of {meta['steps']:,} steps{so_far}",
             "selected_eval": {k: chosen[k] for k in ("success_rate", "mean_cycle_time_s", "mean_energy_J") if k in chosen},
         })

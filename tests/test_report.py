@@ -218,6 +218,9 @@ def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_pat
         {**meta, "steps": 600_000, "run_steps": 1_007_616, "planned_steps": 5_000_000, "finished": False}))
     assert training_origins(tmp_path, ["A"])[0].endswith(  # shipped from a run that goes on
         "seed 3; the best checkpoint at 600,000 of the 1,007,616 steps trained so far (20 min) of a 5,000,000-step run")
+    (tmp_path / "A" / "metadata.json").write_text(json.dumps(
+        {**meta, "steps": 1_007_616, "run_steps": 1_007_616, "checkpoint": "last"}))
+    assert training_origins(tmp_path, ["A"])[0].endswith("seed 3; the last weights of a 1,007,616-step run (20 min)")
     cfg = json.loads((tmp_path / "A" / "config.json").read_text())
     cfg["config"]["randomize"] = ["position-noise:radius_m=0:0.16", "slope.grade=0:0.2"]
     (tmp_path / "A" / "config.json").write_text(json.dumps(cfg))

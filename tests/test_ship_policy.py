@@ -59,3 +59,4 @@ def test_last_ships_the_runs_final_weights_and_names_the_best_it_passed_over(tmp
     assert (meta["steps"], meta["run_steps"], meta["planned_steps"]) == (6_000_000, 6_000_000, 17_500_000)
     assert meta["selected"].startswith("the run's last weights, at 6,000,000 steps; not the run's best checkpoint")
     assert "which chose 4,000,000 steps" in meta["selected"] and meta["selected_eval"] == {}
+    assert meta["checkpoint"] == "last"
