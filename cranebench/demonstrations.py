@@ -1,7 +1,8 @@
-"""Demonstration-initialized training: behaviour cloning of the scripted controller.
+"""Demonstration-initialized training: behaviour cloning of the scripted controller or of a policy.
 
 `cranebench train --set init=scripted` starts PPO from a policy that imitates
-`cranebench.controllers.ScriptedController` instead of from random weights. The demonstrations
+`cranebench.controllers.ScriptedController` instead of from random weights; `--set init=policy
+--set demo_policy=NAME` imitates the mean actions of a trained policy instead (`PolicyExpert`). The demonstrations
 are rolled out with noise on the executed actions while the recorded labels stay the
 controller's own (DART, Laskey et al. 2017), so the clone also sees, and learns to recover from,
 states slightly off the controller's path. PPO then fine-tunes the clone on the task's own reward.
@@ -89,16 +90,40 @@ class _Dart:
         return np.clip(label + self.rng.normal(0.0, self.sigma, label.shape), -1.0, 1.0) if self.sigma else label
 
 
+class PolicyExpert:
+    """A trained policy as the demonstrator: `predict(obs)` is its mean action, as `cranebench eval`
+    acts with it (its own observation statistics); `policy` is what `cranebench eval` takes."""
+
+    def __init__(self, policy: str):
+        from cranebench.episodes import SlotActor
+        from cranebench.policies import BatchActor, resolve
+
+        ref = resolve(policy)
+        if ref.kind != "sb3":
+            raise ValueError(f"demo_policy must be a trained policy, got {policy!r} ({ref.kind}); "
+                             "for the scripted controller use init=scripted")
+        self.sha256 = ref.sha256
+        self._actor = SlotActor(BatchActor(ref))
+
+    def reset(self) -> None:
+        self._actor.reset(0)
+
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        return np.asarray(self._actor.act(obs), np.float32)
+
+
 def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int, show: bool = False,
-            every: int = 50, profile: str = "reference") -> Demonstrations:
-    """Roll out the scripted controller (`profile`: a `cranebench.controllers.PROFILES` key) for
-    `episodes` seeded episodes, with DART noise; with `show`, a progress bar (a line every `every`
-    episodes off a terminal)."""
+            every: int = 50, profile: str = "reference", expert=None) -> Demonstrations:
+    """Roll out `expert` (`reset()`, `predict(obs)`; default: the scripted controller's `profile`, a
+    `cranebench.controllers.PROFILES` key) for `episodes` seeded episodes, with DART noise; with
+    `show`, a progress bar (a line every `every` episodes off a terminal)."""
     from cranebench.controllers import ScriptedController
     from cranebench.env import CraneGraspEnv
 
     env = CraneGraspEnv(lesson=lesson, **env_kwargs)
-    actor = _Dart(ScriptedController(env.model, profile), stream_rng(seed, DEMONSTRATIONS))
+    if expert is None:
+        expert = ScriptedController(env.model, profile)
+    actor = _Dart(expert, stream_rng(seed, DEMONSTRATIONS))
     successes = 0
     with progress_line("demonstrations", episodes, "episodes", every, show) as update:
         for k in range(episodes):

@@ -270,8 +270,12 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         where = ("on the full task" if n_lessons is not None and lesson >= n_lessons - 1
                  else f"through the curriculum from lesson {lesson}")
         profile = cfg.get("demo_profile", "reference")
-        start = (f"behaviour clone of the scripted controller ({profile} profile), then PPO {where}"
-                 if cfg.get("init") == "scripted" else f"PPO from random weights {where}")
+        if cfg.get("init") == "scripted":
+            start = f"behaviour clone of the scripted controller ({profile} profile), then PPO {where}"
+        elif cfg.get("init") == "policy":
+            start = f"behaviour clone of the trained policy {cfg.get('demo_policy')}, then PPO {where}"
+        else:
+            start = f"PPO from random weights {where}"
         if cfg.get("lesson_mix"):
             start += f", rehearsing lessons {cfg.get('lesson_mix_from', 0)}+ in {cfg['lesson_mix']:.0%} of episodes"
         start += f", gamma {cfg.get('gamma', 0.995):g}"

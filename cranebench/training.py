@@ -121,8 +121,10 @@ class TrainConfig:
     use_sde: bool = False
     sde_sample_freq: int = -1
     # Demonstration-initialized runs (`cranebench.demonstrations`; not in the paper):
-    init: str = "none"  # "none": random weights; "scripted": behaviour-clone the scripted controller first
+    init: str = "none"  # "none": random weights; "scripted": behaviour-clone the scripted controller first;
+    # "policy": behaviour-clone the mean actions of the trained policy `demo_policy` first
     demo_profile: str = "reference"  # the scripted profile that demonstrates (`cranebench.controllers.PROFILES`)
+    demo_policy: str = ""  # with init="policy": the demonstrator, a name in policies/ or a policy folder
     demo_episodes: int = 600
     bc_epochs: int = 40
     value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
@@ -163,7 +165,10 @@ class TrainConfig:
              f"vec_env must be 'batched', 'shared', 'subproc' or 'dummy', got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.update_threads > 0, f"update_threads must be positive, got {self.update_threads}"),
-            (self.init in ("none", "scripted"), f"init must be 'none' or 'scripted', got {self.init!r}"),
+            (self.init in ("none", "scripted", "policy"),
+             f"init must be 'none', 'scripted' or 'policy', got {self.init!r}"),
+            (self.init != "policy" or bool(self.demo_policy),
+             "init=policy needs the demonstrating policy: --set demo_policy=NAME (a name in policies/ or a folder)"),
             (self.demo_profile in PROFILES,
              f"demo_profile must be one of {', '.join(PROFILES)}, got {self.demo_profile!r}"),
             (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
@@ -184,6 +189,16 @@ class TrainConfig:
                 raise ValueError(message)
         self.perturbations()  # a bad spec is one line (PerturbationError, a ValueError) before anything runs
         self.randomized()
+        if self.init == "policy":
+            from cranebench.policies import PolicyError, resolve
+
+            try:
+                ref = resolve(self.demo_policy)
+            except PolicyError as exc:
+                raise ValueError(f"demo_policy: {exc}") from None
+            if ref.kind != "sb3":
+                raise ValueError(f"demo_policy must be a trained policy, got {self.demo_policy!r}; "
+                                 "for the scripted controller use init=scripted")
         if self.tensorboard:
             import importlib.util
 
@@ -544,7 +559,7 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
             policy_kwargs={"net_arch": list(config.net_arch), "activation_fn": torch.nn.ReLU,
                            "log_std_init": config.log_std_init},
         )
-        if config.init == "scripted":
+        if config.init in ("scripted", "policy"):
             _clone_scripted(config, model, venv, state["lesson"], run_dir)
     model.set_logger(sb3_logger(config, run_dir))
     callback, progress = run_callbacks(config, run_dir, state)
@@ -591,14 +606,19 @@ def _clone_scripted(config: TrainConfig, model, venv, lesson: int, run_dir: Path
     from cranebench import demonstrations
 
     t0 = time.time()
+    expert = None
+    if config.init == "policy":
+        expert = demonstrations.PolicyExpert(config.demo_policy)
     demos = demonstrations.collect(config.training_env_kwargs(), lesson, config.demo_episodes, config.seed, show=True,
-                                   profile=config.demo_profile)
+                                   profile=config.demo_profile, expert=expert)
     demonstrations.fit_normalizer(venv, demos)
     mse = demonstrations.behaviour_clone(model, venv, demos, config.bc_epochs, config.seed, show=True)
     _write_json(run_dir / DEMO_FILE, {
         "episodes": demos.episodes, "expert_successes": demos.successes, "samples": len(demos.obs),
         "noise_levels": demonstrations.NOISE_LEVELS, "bc_epochs": config.bc_epochs, "final_mse": mse,
-        "lesson": lesson, "profile": config.demo_profile, "wall_time_s": time.time() - t0,
+        "lesson": lesson, "wall_time_s": time.time() - t0,
+        **({"profile": config.demo_profile} if expert is None else
+           {"policy": config.demo_policy, "policy_sha256": expert.sha256}),
     })
 
 

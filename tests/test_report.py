@@ -226,6 +226,10 @@ def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_pat
     (tmp_path / "A" / "config.json").write_text(json.dumps(cfg))
     assert ("gamma 0.99, randomized per episode: position-noise:radius_m=0:0.16, slope.grade=0:0.2; no energy term"
             in training_origins(tmp_path, ["A"])[0])
+    cfg["config"].update(init="policy", demo_policy="T-seed2")
+    (tmp_path / "A" / "config.json").write_text(json.dumps(cfg))
+    assert training_origins(tmp_path, ["A"])[0].startswith(
+        "A: behaviour clone of the trained policy T-seed2, then PPO on the full task, rehearsing lessons 8+")
 
 
 def test_curves_plots_run_folders_and_rejects_a_folder_without_a_log(tmp_path):

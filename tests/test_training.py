@@ -232,6 +232,38 @@ def test_a_training_time_limit_truncates_episodes_and_logs_them_as_timeouts():
     assert progress.rate_of("timeout") == 1.0
 
 
+def test_policy_init_clones_a_trained_policy(tmp_path, capsys):
+    """`init=policy`: the demonstrations are a trained policy's mean actions, exactly as `cranebench
+    eval` acts with it, and the run records which policy (name and hash) demonstrated."""
+    from cranebench.demonstrations import PolicyExpert, collect
+
+    expert = PolicyExpert("A-seed1")
+    demos = collect(TrainConfig().env_kwargs(), 41, 1, seed=3, expert=expert)  # episode 0: no DART noise
+    assert demos.successes == 1 and len(demos.obs) > 50
+    eval_actor = BatchActor(resolve("A-seed1"))
+    eval_actor.reset(0, 0)
+    expected = np.stack([eval_actor.act([0], o[None])[0] for o in demos.obs])
+    np.testing.assert_array_equal(demos.actions, expected.astype(np.float32))
+
+    config = TrainConfig(name="pi", steps=128, init="policy", demo_policy="A-seed1", demo_episodes=2, bc_epochs=5,
+                         start_lesson=41, **{**TINY, "net_arch": (64, 64)})
+    run = train(config, policies_dir=tmp_path)
+    demo = json.loads((run / "demonstrations.json").read_text())
+    assert demo["policy"] == "A-seed1" and demo["policy_sha256"] == resolve("A-seed1").sha256
+    assert "profile" not in demo and demo["episodes"] == 2
+
+
+def test_policy_init_needs_a_trained_policy():
+    with pytest.raises(ValueError, match="init=policy needs the demonstrating policy"):
+        TrainConfig(init="policy").validate()
+    with pytest.raises(ValueError, match="demo_policy: unknown policy 'nope'; valid: scripted"):
+        TrainConfig(init="policy", demo_policy="nope").validate()
+    with pytest.raises(ValueError, match="demo_policy must be a trained policy, got 'scripted'"):
+        TrainConfig(init="policy", demo_policy="scripted").validate()
+    result = runner.invoke(app, ["train", "--name", "x", "--set", "init=policy"])
+    assert result.exit_code == 2 and "init=policy needs the demonstrating policy" in result.output
+
+
 def test_every_shipped_policy_and_committed_run_reproduces_from_its_config_json(monkeypatch):
     """`reproduce` in a run's config.json is the `cranebench train` command that trains exactly its
     settings and step count with today's defaults (a default that changes changes the command)."""
