@@ -560,7 +560,7 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
                            "log_std_init": config.log_std_init},
         )
         if config.init in ("scripted", "policy"):
-            _clone_scripted(config, model, venv, state["lesson"], run_dir)
+            _clone_demonstrator(config, model, venv, state["lesson"], run_dir)
     model.set_logger(sb3_logger(config, run_dir))
     callback, progress = run_callbacks(config, run_dir, state)
     interrupted = False
@@ -602,7 +602,7 @@ def _demo_samples(run_dir: Path) -> int:
     return int(json.loads(path.read_text())["samples"]) if path.exists() else 0
 
 
-def _clone_scripted(config: TrainConfig, model, venv, lesson: int, run_dir: Path) -> None:
+def _clone_demonstrator(config: TrainConfig, model, venv, lesson: int, run_dir: Path) -> None:
     from cranebench import demonstrations
 
     t0 = time.time()
