@@ -2,7 +2,8 @@
 
 `cranebench train --set init=scripted` starts PPO from a policy that imitates
 `cranebench.controllers.ScriptedController` instead of from random weights; `--set init=policy
---set demo_policy=NAME` imitates the mean actions of a trained policy instead (`PolicyExpert`). The demonstrations
+--set demo_policy=NAME` imitates the mean actions of a trained policy instead, acted on as
+`cranebench eval` acts with it. The demonstrations
 are rolled out with noise on the executed actions while the recorded labels stay the
 controller's own (DART, Laskey et al. 2017), so the clone also sees, and learns to recover from,
 states slightly off the controller's path. PPO then fine-tunes the clone on the task's own reward.
@@ -72,8 +73,9 @@ def progress_line(description: str, total: int, unit: str, every: int,
 
 
 class _Dart:
-    """The expert's actor: records each observation and the expert's clean label, and executes the
-    label with Gaussian noise of std `sigma` (none at 0), clipped to the action box."""
+    """Wraps the expert, an actor of `cranebench.episodes.run_episode` (`reset(seed)`, `act(obs)`):
+    records each observation and the expert's clean label (float32), and executes the label with
+    Gaussian noise of std `sigma` (none at 0), clipped to the action box."""
 
     def __init__(self, expert, rng: np.random.Generator):
         self.expert, self.rng, self.sigma = expert, rng, 0.0
@@ -81,48 +83,28 @@ class _Dart:
         self.labels: list[np.ndarray] = []
 
     def reset(self, seed: int) -> None:
-        self.expert.reset()
+        self.expert.reset(seed)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        label = self.expert.predict(obs)
+        label = np.asarray(self.expert.act(obs), np.float32)
         self.obs.append(obs)
         self.labels.append(label)
         return np.clip(label + self.rng.normal(0.0, self.sigma, label.shape), -1.0, 1.0) if self.sigma else label
 
 
-class PolicyExpert:
-    """A trained policy as the demonstrator: `predict(obs)` is its mean action, as `cranebench eval`
-    acts with it (its own observation statistics); `policy` is what `cranebench eval` takes."""
-
-    def __init__(self, policy: str):
-        from cranebench.episodes import SlotActor
-        from cranebench.policies import BatchActor, resolve
-
-        ref = resolve(policy)
-        if ref.kind != "sb3":
-            raise ValueError(f"demo_policy must be a trained policy, got {policy!r} ({ref.kind}); "
-                             "for the scripted controller use init=scripted")
-        self.sha256 = ref.sha256
-        self._actor = SlotActor(BatchActor(ref))
-
-    def reset(self) -> None:
-        self._actor.reset(0)
-
-    def predict(self, obs: np.ndarray) -> np.ndarray:
-        return np.asarray(self._actor.act(obs), np.float32)
-
-
 def collect(env_kwargs: dict, lesson: int | None, episodes: int, seed: int, show: bool = False,
             every: int = 50, profile: str = "reference", expert=None) -> Demonstrations:
-    """Roll out `expert` (`reset()`, `predict(obs)`; default: the scripted controller's `profile`, a
-    `cranebench.controllers.PROFILES` key) for `episodes` seeded episodes, with DART noise; with
-    `show`, a progress bar (a line every `every` episodes off a terminal)."""
+    """Roll out `expert`, an actor as `cranebench.episodes.run_episode` takes (default: the scripted
+    controller's `profile`, a `cranebench.controllers.PROFILES` key), for `episodes` seeded
+    episodes, with DART noise; with `show`, a progress bar (a line every `every` episodes off a
+    terminal)."""
     from cranebench.controllers import ScriptedController
     from cranebench.env import CraneGraspEnv
+    from cranebench.episodes import ControllerActor
 
     env = CraneGraspEnv(lesson=lesson, **env_kwargs)
     if expert is None:
-        expert = ScriptedController(env.model, profile)
+        expert = ControllerActor(ScriptedController(env.model, profile))
     actor = _Dart(expert, stream_rng(seed, DEMONSTRATIONS))
     successes = 0
     with progress_line("demonstrations", episodes, "episodes", every, show) as update:

@@ -269,8 +269,8 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         n_lessons = meta.get("n_lessons")
         where = ("on the full task" if n_lessons is not None and lesson >= n_lessons - 1
                  else f"through the curriculum from lesson {lesson}")
-        profile = cfg.get("demo_profile", "reference")
         if cfg.get("init") == "scripted":
+            profile = cfg.get("demo_profile", "reference")
             start = f"behaviour clone of the scripted controller ({profile} profile), then PPO {where}"
         elif cfg.get("init") == "policy":
             start = f"behaviour clone of the trained policy {cfg.get('demo_policy')}, then PPO {where}"

@@ -606,9 +606,13 @@ def _clone_demonstrator(config: TrainConfig, model, venv, lesson: int, run_dir: 
     from cranebench import demonstrations
 
     t0 = time.time()
-    expert = None
-    if config.init == "policy":
-        expert = demonstrations.PolicyExpert(config.demo_policy)
+    expert = ref = None
+    if config.init == "policy":  # validated a trained policy (`TrainConfig.validate`)
+        from cranebench.episodes import SlotActor
+        from cranebench.policies import BatchActor, resolve
+
+        ref = resolve(config.demo_policy)
+        expert = SlotActor(BatchActor(ref))
     demos = demonstrations.collect(config.training_env_kwargs(), lesson, config.demo_episodes, config.seed, show=True,
                                    profile=config.demo_profile, expert=expert)
     demonstrations.fit_normalizer(venv, demos)
@@ -618,7 +622,7 @@ def _clone_demonstrator(config: TrainConfig, model, venv, lesson: int, run_dir: 
         "noise_levels": demonstrations.NOISE_LEVELS, "bc_epochs": config.bc_epochs, "final_mse": mse,
         "lesson": lesson, "wall_time_s": time.time() - t0,
         **({"profile": config.demo_profile} if expert is None else
-           {"policy": config.demo_policy, "policy_sha256": expert.sha256}),
+           {"policy": config.demo_policy, "policy_sha256": ref.sha256}),
     })
 
 

@@ -235,9 +235,10 @@ def test_a_training_time_limit_truncates_episodes_and_logs_them_as_timeouts():
 def test_policy_init_clones_a_trained_policy(tmp_path, capsys):
     """`init=policy`: the demonstrations are a trained policy's mean actions, exactly as `cranebench
     eval` acts with it, and the run records which policy (name and hash) demonstrated."""
-    from cranebench.demonstrations import PolicyExpert, collect
+    from cranebench.demonstrations import collect
+    from cranebench.episodes import SlotActor
 
-    expert = PolicyExpert("A-seed1")
+    expert = SlotActor(BatchActor(resolve("A-seed1")))
     demos = collect(TrainConfig().env_kwargs(), 41, 1, seed=3, expert=expert)  # episode 0: no DART noise
     assert demos.successes == 1 and len(demos.obs) > 50
     eval_actor = BatchActor(resolve("A-seed1"))
