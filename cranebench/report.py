@@ -297,17 +297,16 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
                   if cfg.get("energy") else "no energy term")
         if cfg.get("shaping_weight", 0.02) == 0:
             reward += ", no shaping"
-        budget = (f"{meta['steps']:,} PPO steps in {meta['wall_time_s'] / 60:.0f} min"
-                  if "steps" in meta and "wall_time_s" in meta else "no metadata")
+        minutes = f"{meta['wall_time_s'] / 60:.0f} min" if "wall_time_s" in meta else ""
+        budget = f"{meta['steps']:,} PPO steps in {minutes}" if "steps" in meta and minutes else "no metadata"
         if "run_steps" in meta:  # shipped from a checkpoint of a longer run (scripts/ship_policy.py)
             if meta.get("checkpoint") == "last":  # scripts/ship_policy.py --last
-                budget = f"the last weights of a {meta['run_steps']:,}-step run ({meta['wall_time_s'] / 60:.0f} min)"
+                budget = f"the last weights of a {meta['run_steps']:,}-step run ({minutes})"
             elif not meta.get("finished", True) and "planned_steps" in meta:
                 budget = (f"the best checkpoint at {meta['steps']:,} of the {meta['run_steps']:,} steps trained so "
-                          f"far ({meta['wall_time_s'] / 60:.0f} min) of a {meta['planned_steps']:,}-step run")
+                          f"far ({minutes}) of a {meta['planned_steps']:,}-step run")
             else:
-                budget = (f"the best checkpoint at {meta['steps']:,} of a {meta['run_steps']:,}-step run "
-                          f"({meta['wall_time_s'] / 60:.0f} min)")
+                budget = f"the best checkpoint at {meta['steps']:,} of a {meta['run_steps']:,}-step run ({minutes})"
         lines.append(f"{name}: {start}; {reward}; seed {cfg.get('seed')}; {budget}")
     return lines
 
