@@ -274,6 +274,8 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
             start = f"behaviour clone of the scripted controller ({profile} profile), then PPO {where}"
         elif cfg.get("init") == "policy":
             start = f"behaviour clone of the trained policy {cfg.get('demo_policy')}, then PPO {where}"
+        elif cfg.get("init") == "weights":
+            start = f"the trained policy {cfg.get('demo_policy')}'s own weights, then PPO {where}"
         else:
             start = f"PPO from random weights {where}"
         if cfg.get("lesson_mix"):

@@ -44,6 +44,9 @@ if TYPE_CHECKING:
     from cranebench.callbacks import RunProgress
     from cranebench.env import CraneGraspEnv
 
+# How a run's network starts (`TrainConfig.init`).
+INITS = ("none", "scripted", "policy", "weights")
+
 __all__ = ["TrainConfig", "train", "train_or_resume", "train_seeds", "make_vec_env", "BEST_DIR", "MODEL_FILE",
            "NORM_FILE", "CONFIG_FILE", "LOG_FILE", "EVAL_FILE", "META_FILE", "STATE_FILE", "DEMO_FILE", "POLICIES_DIR", "RUNS_DIR"]
 
@@ -122,9 +125,10 @@ class TrainConfig:
     sde_sample_freq: int = -1
     # Demonstration-initialized runs (`cranebench.demonstrations`; not in the paper):
     init: str = "none"  # "none": random weights; "scripted": behaviour-clone the scripted controller first;
-    # "policy": behaviour-clone the mean actions of the trained policy `demo_policy` first
+    # "policy": behaviour-clone the mean actions of the trained policy `demo_policy` first; "weights":
+    # start from `demo_policy`'s own network (actor, critic and log std) and observation normalization
     demo_profile: str = "reference"  # the scripted profile that demonstrates (`cranebench.controllers.PROFILES`)
-    demo_policy: str = ""  # with init="policy": the demonstrator, a name in policies/ or a policy folder
+    demo_policy: str = ""  # with init="policy" or "weights": the demonstrator, a name in policies/ or a policy folder
     demo_episodes: int = 600
     bc_epochs: int = 40
     value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
@@ -165,10 +169,9 @@ class TrainConfig:
              f"vec_env must be 'batched', 'shared', 'subproc' or 'dummy', got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.update_threads > 0, f"update_threads must be positive, got {self.update_threads}"),
-            (self.init in ("none", "scripted", "policy"),
-             f"init must be 'none', 'scripted' or 'policy', got {self.init!r}"),
-            (self.init != "policy" or bool(self.demo_policy),
-             "init=policy needs the demonstrating policy: --set demo_policy=NAME (a name in policies/ or a folder)"),
+            (self.init in INITS, f"init must be one of {', '.join(INITS)}, got {self.init!r}"),
+            (self.init not in ("policy", "weights") or bool(self.demo_policy),
+             f"init={self.init} needs the demonstrating policy: --set demo_policy=NAME (a name in policies/ or a folder)"),
             (self.demo_profile in PROFILES,
              f"demo_profile must be one of {', '.join(PROFILES)}, got {self.demo_profile!r}"),
             (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
@@ -189,7 +192,7 @@ class TrainConfig:
                 raise ValueError(message)
         self.perturbations()  # a bad spec is one line (PerturbationError, a ValueError) before anything runs
         self.randomized()
-        if self.init == "policy":
+        if self.init in ("policy", "weights"):
             from cranebench.policies import PolicyError, resolve
 
             try:
@@ -199,6 +202,8 @@ class TrainConfig:
             if ref.kind != "sb3":
                 raise ValueError(f"demo_policy must be a trained policy, got {self.demo_policy!r}; "
                                  "for the scripted controller use init=scripted")
+            if self.init == "weights":
+                _check_weights(self, ref)
         if self.tensorboard:
             import importlib.util
 
@@ -561,6 +566,8 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
         )
         if config.init in ("scripted", "policy"):
             _clone_demonstrator(config, model, venv, state["lesson"], run_dir)
+        elif config.init == "weights":
+            _load_weights(config, model, venv, run_dir)
     model.set_logger(sb3_logger(config, run_dir))
     callback, progress = run_callbacks(config, run_dir, state)
     interrupted = False
@@ -600,6 +607,40 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
 def _demo_samples(run_dir: Path) -> int:
     path = run_dir / DEMO_FILE
     return int(json.loads(path.read_text())["samples"]) if path.exists() else 0
+
+
+def _check_weights(config: TrainConfig, ref) -> None:
+    """Refuse (ValueError) an init=weights run whose network the demonstrator's weights do not fit."""
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    from cranebench.observation import FRAME_SIZE
+
+    data, _, _ = load_from_zip_file(ref.model_path, device="cpu", print_system_info=False, load_data=True)
+    theirs = (tuple(data["observation_space"].shape), tuple((data.get("policy_kwargs") or {}).get("net_arch", ())),
+              bool(data.get("use_sde", False)))
+    ours = ((config.n_stack * FRAME_SIZE,), tuple(config.net_arch), config.use_sde)
+    if theirs != ours:
+        raise ValueError(f"init=weights: {config.demo_policy!r} has observations {theirs[0]}, net_arch "
+                         f"{list(theirs[1])} and use_sde={theirs[2]}; this run needs the same (it has "
+                         f"{ours[0]}, {list(ours[1])}, use_sde={ours[2]}): set n_stack, net_arch and use_sde to match")
+
+
+def _load_weights(config: TrainConfig, model, venv, run_dir: Path) -> None:
+    """Start `model` from `demo_policy`'s network (actor, critic, log std) and `venv` from its
+    observation statistics; the return statistics start afresh (this run's reward may differ).
+    Checked to fit by `TrainConfig.validate`."""
+    import pickle
+
+    from cranebench.policies import _load_sb3_policy, resolve
+
+    ref = resolve(config.demo_policy)
+    policy = _load_sb3_policy(ref.model_path)
+    model.policy.load_state_dict(policy.state_dict())
+    with open(ref.norm_path, "rb") as f:
+        source = pickle.load(f)
+    venv.obs_rms = source.obs_rms.copy()
+    _write_json(run_dir / DEMO_FILE, {"policy": config.demo_policy, "policy_sha256": ref.sha256, "init": "weights",
+                                      "samples": 0, "obs_count": float(source.obs_rms.count)})
 
 
 def _clone_demonstrator(config: TrainConfig, model, venv, lesson: int, run_dir: Path) -> None:

@@ -265,6 +265,44 @@ def test_policy_init_needs_a_trained_policy():
     assert result.exit_code == 2 and "init=policy needs the demonstrating policy" in result.output
 
 
+def test_weights_init_starts_from_the_trained_policys_network_and_normalization(tmp_path):
+    """`init=weights`: the run's actor and log std are the demonstrator's own (held here by the value
+    warm-up), its observation statistics continue the demonstrator's, and its critic trains."""
+    import torch
+    from stable_baselines3 import PPO
+
+    from cranebench.policies import _load_sb3_policy
+
+    ref = resolve("T-seed2")
+    # Two rollouts, both of the warm-up (the learning rate decays to 0 at the last update).
+    config = TrainConfig(name="w", steps=256, init="weights", demo_policy="T-seed2", value_warmup_rollouts=2,
+                         start_lesson=41, **{**TINY, "net_arch": (256, 256, 256)})
+    run = train(config, policies_dir=tmp_path)
+    source, trained = _load_sb3_policy(ref.model_path).state_dict(), PPO.load(run / "model.zip").policy.state_dict()
+    actor = [k for k in source if k.startswith(("mlp_extractor.policy_net", "action_net")) or k == "log_std"]
+    assert len(actor) == 9  # three hidden layers, the action head, the log std
+    for key in actor:
+        torch.testing.assert_close(trained[key], source[key], rtol=0, atol=0)
+    assert not torch.equal(trained["value_net.weight"], source["value_net.weight"])
+    with open(ref.norm_path, "rb") as f:
+        before = pickle.load(f).obs_rms
+    with open(run / "vecnormalize.pkl", "rb") as f:
+        after = pickle.load(f).obs_rms
+    assert after.count == pytest.approx(before.count + 256)
+    assert np.abs(after.mean - before.mean).max() < 0.05 * np.sqrt(before.var).max()
+    demo = json.loads((run / "demonstrations.json").read_text())
+    assert demo["init"] == "weights" and demo["policy_sha256"] == ref.sha256 and demo["samples"] == 0
+
+
+def test_weights_init_refuses_a_network_that_does_not_fit():
+    with pytest.raises(ValueError, match=r"init=weights: 'T-seed2' has observations \(240,\), net_arch \[256, 256, 256\]"):
+        TrainConfig(init="weights", demo_policy="T-seed2", net_arch=(32, 32)).validate()
+    result = runner.invoke(app, ["train", "--name", "x", "--set", "init=weights", "--set", "demo_policy=T-seed2",
+                                 "--set", "n_stack=4"])
+    assert result.exit_code == 2 and "set n_stack, net_arch and use_sde to match" in result.output
+    assert "Traceback" not in result.output
+
+
 def test_every_shipped_policy_and_committed_run_reproduces_from_its_config_json(monkeypatch):
     """`reproduce` in a run's config.json is the `cranebench train` command that trains exactly its
     settings and step count with today's defaults (a default that changes changes the command)."""
