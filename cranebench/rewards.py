@@ -4,6 +4,12 @@ The env's reward is the paper's (success, optionally energy-scaled, and the prox
 What is here changes only what a training run optimizes, never what an evaluation measures:
 evaluations and the results store run the bare env.
 
+`FailurePenalty` is not potential-based: it charges the step that ends an episode in a failure
+(a bunk stake, the maximum force at a range limit, instability), where the paper's reward only
+forfeits the success. It changes the optimal policy on purpose: a policy fine-tuned for short
+cycles with a discount of 0.99 loses little by risking a stake (a failure costs the same as a
+success delayed by a few seconds), so its deterministic path threads the stakes with no margin.
+
 `GraspPotential` is potential-based shaping (Ng, Harada and Russell, ICML 1999): each decision
 earns `gamma * Phi(s') - Phi(s)`, so the shaping of a whole episode telescopes to at most
 `Phi` of its last state and no policy can farm it; the optimal policy of the task is unchanged.
@@ -29,9 +35,10 @@ import gymnasium as gym
 
 from cranebench.env import LIFT_MARGIN_M
 from cranebench.model import LOG_RADIUS_M
+from cranebench.observation import TERMINATIONS
 from cranebench.physics import BOTH_CLAWS
 
-__all__ = ["GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M"]
+__all__ = ["FAILURES", "FailurePenalty", "GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M"]
 
 # Distances from the grasp centre to the log's centre: within MISS_FREE_M a closed grapple costs
 # nothing (the scripted controller's claws touch the log at d = 0.20-0.22 m; the lesson-0 log starts
@@ -105,3 +112,24 @@ class GraspPotential(gym.Wrapper):
         self._phi = phi
         info["grasp_potential"] = phi
         return obs, reward + shaping, terminated, truncated, info
+
+
+FAILURES = tuple(t for t in TERMINATIONS if t not in ("success", "timeout"))
+
+
+class FailurePenalty(gym.Wrapper):
+    """Subtracts `penalty` from the reward of the step that ends an episode in one of `FAILURES`
+    (`info["termination"]`); every other step's reward is the wrapped env's. The env's success
+    reward is 100, so `penalty=100` makes a failure cost as much as a success earns."""
+
+    def __init__(self, env: gym.Env, penalty: float):
+        super().__init__(env)
+        if penalty < 0:
+            raise ValueError(f"failure penalty must not be negative, got {penalty}")
+        self.penalty = float(penalty)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated and info.get("termination") in FAILURES:
+            reward -= self.penalty
+        return obs, reward, terminated, truncated, info

@@ -94,6 +94,10 @@ class TrainConfig:
     # Weight of its miss term: a grapple closed away from the log costs up to this much potential
     # (`GraspPotential`'s `miss_weight`; not in the paper). Needs grasp_shaping's wrapper; 0: off.
     miss_shaping: float = 20.0
+    # Reward of the step that ends a training episode in a failure (bunk stake, force at a range
+    # limit, instability), on top of the env's forfeit (`cranebench.rewards.FailurePenalty`; not in
+    # the paper; the success reward is 100). Training envs only; 0: off.
+    failure_penalty: float = 0.0
     # VecNormalize's bound on a normalized reward (SB3's default 10 cut a normalized success to 10).
     clip_reward: float = 100.0
     advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
@@ -178,6 +182,7 @@ class TrainConfig:
             (self.eval_episodes >= 0, f"eval_episodes must not be negative, got {self.eval_episodes}"),
             (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
             (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
+            (self.failure_penalty >= 0, f"failure_penalty must not be negative, got {self.failure_penalty}"),
             (self.start_jitter >= 0, f"start_jitter must not be negative, got {self.start_jitter}"),
             (self.claw_plane_from >= 0, f"claw_plane_from must not be negative, got {self.claw_plane_from}"),
             (self.train_time_limit_s >= 0, f"train_time_limit_s must not be negative, got {self.train_time_limit_s}"),
@@ -251,6 +256,7 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
     perturbation objects) and `randomized` `config.randomized()`; the training-only wrappers
     (grasp potential, time limit) follow `config`."""
     grasp_shaping, miss_shaping, time_limit_s = config.grasp_shaping, config.miss_shaping, config.train_time_limit_s
+    failure_penalty = config.failure_penalty
 
     def thunk():
         if randomized:
@@ -266,6 +272,10 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
             from cranebench.rewards import GraspPotential
 
             env = GraspPotential(env, grasp_shaping, config.gamma, miss_shaping)
+        if failure_penalty:
+            from cranebench.rewards import FailurePenalty
+
+            env = FailurePenalty(env, failure_penalty)
         if time_limit_s:
             from gymnasium.wrappers import TimeLimit
 

@@ -71,3 +71,35 @@ def test_the_miss_term_charges_a_grapple_shut_away_from_the_log_and_repays_reope
     near = _close_then_open(lesson=0)  # the log between the open claws
     assert np.abs(near).max() < 0.5  # shutting on the log costs nothing
     assert np.all(_close_then_open(lesson=2, miss=0.0) == 0.0)  # the term off
+
+
+def test_failure_penalty_charges_the_failing_step_only():
+    """Booms lowered onto the bunk end in a bunk collision: that step, and only it, costs the penalty;
+    a success is untouched (the scripted episode's rewards are the bare env's)."""
+    from cranebench.rewards import FailurePenalty
+
+    env, bare = FailurePenalty(CraneGraspEnv(), 100.0), CraneGraspEnv()
+    env.reset(seed=3), bare.reset(seed=3)
+    for _ in range(400):
+        action = np.array([0, -1.0, 0, 0, 0, 0])  # lower the booms onto the bunk
+        _, r, term, _, info = env.step(action)
+        _, r_bare, _, _, _ = bare.step(action)
+        if term:
+            break
+        assert r == r_bare
+    assert info["termination"] == "bunk_collision" and r_bare == 0.0 and r == -100.0
+
+    env, bare = FailurePenalty(CraneGraspEnv(), 100.0), CraneGraspEnv()
+    controller = ScriptedController(bare.model)
+    obs, _ = env.reset(seed=0)
+    bare.reset(seed=0)
+    controller.reset()
+    while True:
+        action = controller.predict(obs)
+        obs, r, term, trunc, info = env.step(action)
+        assert r == bare.step(action)[1]
+        if term or trunc:
+            break
+    assert info["termination"] == "success"
+    with pytest.raises(ValueError, match="failure penalty must not be negative"):
+        FailurePenalty(CraneGraspEnv(), -1.0)
