@@ -8,10 +8,7 @@ what that split allows on 2 cores at best: 2 / (env time + learner time) per age
 of a perfect overlap of env and learner over both cores.
 
     python benchmarks/train_throughput.py [--steps 81920] [--envs 16] [--vec-env dummy batched shared subproc]
-                                          [--update-threads 1 2] [--overlap off on] [--rounds 1]
-
-`--overlap on` times `--set overlap=true` (`cranebench.overlap`: the next rollout collected while
-the update trains; its env and update times then overlap and do not add up to the wall time).
+                                          [--update-threads 1 2] [--rounds 1]
 
 Every other setting is `cranebench train`'s default (16 envs x 512 decisions per rollout, batches
 of 1,024, 5 epochs; `--envs` keeps the rollout's 8,192 decisions); no checkpoint evaluation.
@@ -146,8 +143,6 @@ def main() -> None:
     parser.add_argument("--vec-env", nargs="+", default=["dummy", "shared"])
     parser.add_argument("--update-threads", nargs="+", type=int, default=[1, 2],
                         help="torch threads during PPO's update (the rollout keeps 1)")
-    parser.add_argument("--overlap", nargs="+", choices=["off", "on"], default=["off"],
-                        help="rollout and update in turn (off) or side by side (on; 1 update thread only)")
     default = TrainConfig()
     rollout = default.n_envs * default.n_steps
     parser.add_argument("--envs", type=int, default=default.n_envs,
@@ -159,22 +154,20 @@ def main() -> None:
     print(f"{args.envs} envs x {n_steps} steps per rollout, {args.rounds} round(s), interleaved")
     from dataclasses import replace
 
-    variants = [(vec, threads, lap) for vec in args.vec_env for threads in args.update_threads for lap in args.overlap
-                if lap == "off" or threads == 1]
+    variants = [(vec, threads) for vec in args.vec_env for threads in args.update_threads]
     ratios: dict = {v: [] for v in variants}
     rates: dict = {v: [] for v in variants}
     for r in range(args.rounds):
         top = ceiling(base, args.steps)
         print(f"round {r + 1}: SB3 PPO on a trivial env, 1 thread (ceiling): {top:8.0f} agent steps/s")
-        for vec, threads, lap in variants:
-            rate, env_share, update_share = ours(replace(base, vec_env=vec, update_threads=threads, overlap=lap == "on"))
-            rates[(vec, threads, lap)].append(rate)
-            ratios[(vec, threads, lap)].append(rate / top)
-            print(f"  cranebench train, {vec:8s} vec env, {threads} update threads, overlap {lap:3s}: "
-                  f"{rate:8.0f} agent steps/s  "
+        for vec, threads in variants:
+            rate, env_share, update_share = ours(replace(base, vec_env=vec, update_threads=threads))
+            rates[(vec, threads)].append(rate)
+            ratios[(vec, threads)].append(rate / top)
+            print(f"  cranebench train, {vec:8s} vec env, {threads} update threads: {rate:8.0f} agent steps/s  "
                   f"({rate / top:.2f} x ceiling); in the vec env {env_share / rate * 1e6:.0f} us, in PPO's update "
                   f"{update_share / rate * 1e6:.0f} us per agent step")
-            if vec == "dummy" and lap == "off":  # one process: the env's and the learner's times add up
+            if vec == "dummy":  # one process: the env's and the learner's times add up
                 t_env, t_learn = env_share / rate, (1.0 - env_share) / rate
                 print(f"    env step and reset: {env_share:.0%} of the wall time, {t_env * 1e6:.0f} us per agent step; "
                       f"learner and the rest: {t_learn * 1e6:.0f} us; bound on 2 cores with perfect overlap, "
@@ -183,8 +176,8 @@ def main() -> None:
     first = variants[0]
     for v in variants:
         rel = np.median(np.array(rates[v]) / np.array(rates[first]))
-        print(f"  {v[0]:8s} vec env, {v[1]} update threads, overlap {v[2]:3s}: {np.median(rates[v]):8.0f} agent steps/s, "
-              f"{np.median(ratios[v]):.2f} x ceiling, {rel:.2f} x {first[0]} with {first[1]} thread(s), overlap {first[2]}")
+        print(f"  {v[0]:8s} vec env, {v[1]} update threads: {np.median(rates[v]):8.0f} agent steps/s, "
+              f"{np.median(ratios[v]):.2f} x ceiling, {rel:.2f} x {first[0]} with {first[1]} thread(s)")
 
 
 if __name__ == "__main__":

@@ -150,10 +150,6 @@ class TrainConfig:
     # 2 make the update alone 1.6x faster on this 2-core machine, but a whole run no faster (0.77-1.04x
     # of 1 thread with the shared vec env, `benchmarks/train_throughput.py`), so 1.
     update_threads: int = 1
-    # Collect the next rollout while the update trains on the last one, with the weights from
-    # before that update (`cranebench.overlap.OverlapPPO`: a policy lag of one rollout; not in the
-    # paper, and a different trajectory from a run without it). Needs update_threads=1.
-    overlap: bool = False
     device: str = "cpu"
     # A folder for TensorBoard event files of SB3's logger (under it, one folder per run name); "": none.
     # SB3's logger always writes sb3_log.csv in the run folder.
@@ -177,9 +173,6 @@ class TrainConfig:
              f"vec_env must be 'batched', 'shared', 'subproc' or 'dummy', got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.update_threads > 0, f"update_threads must be positive, got {self.update_threads}"),
-            (not self.overlap or self.update_threads == 1,
-             f"overlap runs the update beside the rollout, on a core of its own: update_threads must be 1, "
-             f"got {self.update_threads}"),
             (self.init in INITS, f"init must be one of {', '.join(INITS)}, got {self.init!r}"),
             (self.init not in ("policy", "weights") or bool(self.demo_policy),
              f"init={self.init} needs the demonstrating policy: --set demo_policy=NAME (a name in policies/ or a folder)"),
@@ -564,18 +557,14 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
                                         "randomized": [f"{p.name}={p.low:g}:{p.high:g}" for p in config.randomized()]})
 
     torch.set_num_threads(1)
-    if config.overlap:
-        from cranebench.overlap import OverlapPPO as algorithm
-    else:
-        algorithm = PPO
     venv = make_vec_env(config, state["lesson"])
     if resume:
         venv = VecNormalize.load(str(run_dir / NORM_FILE), venv)
         venv.training = True
-        model = algorithm.load(run_dir / MODEL_FILE, env=venv, device=config.device)
+        model = PPO.load(run_dir / MODEL_FILE, env=venv, device=config.device)
     else:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=config.gamma, clip_reward=config.clip_reward)
-        model = algorithm(
+        model = PPO(
             "MlpPolicy", venv, learning_rate=linear_schedule(config.learning_rate),
             n_steps=config.n_steps, batch_size=config.batch_size, n_epochs=config.n_epochs,
             gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
