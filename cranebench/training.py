@@ -133,6 +133,10 @@ class TrainConfig:
     # start from `demo_policy`'s own network (actor, critic and log std) and observation normalization
     demo_profile: str = "reference"  # the scripted profile that demonstrates (`cranebench.controllers.PROFILES`)
     demo_policy: str = ""  # with init="policy" or "weights": the demonstrator, a name in policies/ or a policy folder
+    # With init="weights": start the log std at `log_std_init` instead of the demonstrator's own
+    # (its exploration noise; less noise than it trained with makes the stochastic policy that PPO
+    # improves closer to the deterministic one that is evaluated).
+    reset_log_std: bool = False
     demo_episodes: int = 600
     bc_epochs: int = 40
     value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
@@ -174,6 +178,8 @@ class TrainConfig:
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.update_threads > 0, f"update_threads must be positive, got {self.update_threads}"),
             (self.init in INITS, f"init must be one of {', '.join(INITS)}, got {self.init!r}"),
+            (not self.reset_log_std or self.init == "weights",
+             f"reset_log_std resets the log std of init=weights, got init={self.init}"),
             (self.init not in ("policy", "weights") or bool(self.demo_policy),
              f"init={self.init} needs the demonstrating policy: --set demo_policy=NAME (a name in policies/ or a folder)"),
             (self.demo_profile in PROFILES,
@@ -641,11 +647,16 @@ def _load_weights(config: TrainConfig, model, venv, run_dir: Path) -> None:
     Checked to fit by `TrainConfig.validate`."""
     import pickle
 
+    import torch
+
     from cranebench.policies import _load_sb3_policy, resolve
 
     ref = resolve(config.demo_policy)
     policy = _load_sb3_policy(ref.model_path)
     model.policy.load_state_dict(policy.state_dict())
+    if config.reset_log_std:
+        with torch.no_grad():
+            model.policy.log_std.fill_(config.log_std_init)
     with open(ref.norm_path, "rb") as f:
         source = pickle.load(f)
     venv.obs_rms = source.obs_rms.copy()

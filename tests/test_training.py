@@ -294,6 +294,19 @@ def test_weights_init_starts_from_the_trained_policys_network_and_normalization(
     assert demo["init"] == "weights" and demo["policy_sha256"] == ref.sha256 and demo["samples"] == 0
 
 
+def test_weights_init_can_restart_the_exploration_noise(tmp_path):
+    import torch
+    from stable_baselines3 import PPO
+
+    config = TrainConfig(name="w", steps=128, init="weights", demo_policy="A-seed1", reset_log_std=True,
+                         log_std_init=-2.3, value_warmup_rollouts=1, start_lesson=41,
+                         **{**TINY, "net_arch": (256, 256, 256)})
+    log_std = PPO.load(train(config, policies_dir=tmp_path) / "model.zip").policy.log_std
+    torch.testing.assert_close(log_std, torch.full((6,), -2.3), rtol=0, atol=0)  # A-seed1's own: -1.6
+    with pytest.raises(ValueError, match="reset_log_std resets the log std of init=weights, got init=scripted"):
+        TrainConfig(init="scripted", reset_log_std=True).validate()
+
+
 def test_weights_init_refuses_a_network_that_does_not_fit():
     with pytest.raises(ValueError, match=r"init=weights: 'T-seed2' has observations \(240,\), net_arch \[256, 256, 256\]"):
         TrainConfig(init="weights", demo_policy="T-seed2", net_arch=(32, 32)).validate()
