@@ -33,7 +33,7 @@ import math
 
 import gymnasium as gym
 
-from cranebench.env import LIFT_MARGIN_M
+from cranebench.env import ENCLOSE_HALF_WIDTH_M, ENCLOSE_MIN_COS, ENCLOSE_Z_M, LIFT_MARGIN_M
 from cranebench.model import LOG_RADIUS_M
 from cranebench.observation import TERMINATIONS
 from cranebench.physics import BOTH_CLAWS
@@ -65,8 +65,12 @@ class GraspPotential(gym.Wrapper):
     unchanged.
     """
 
-    def __init__(self, env: gym.Env, weight: float, gamma: float, miss_weight: float = 0.0):
+    def __init__(self, env: gym.Env, weight: float, gamma: float, miss_weight: float = 0.0,
+                 enclose_weight: float = 0.0):
         super().__init__(env)
+        if enclose_weight < 0:
+            raise ValueError(f"enclose shaping weight must not be negative, got {enclose_weight}")
+        self.enclose_weight = float(enclose_weight)
         if weight < 0:
             raise ValueError(f"grasp shaping weight must not be negative, got {weight}")
         if miss_weight < 0:
@@ -97,7 +101,28 @@ class GraspPotential(gym.Wrapper):
         if physics.contact_flags() & BOTH_CLAWS != BOTH_CLAWS:
             return phi
         lift = float(physics.data.xpos[physics.log_body][2]) - (crane._support_z + LOG_RADIUS_M)
-        return phi + self.weight * (1.0 + min(max(lift, 0.0) / LIFT_MARGIN_M, 1.0)) / 2.0
+        phi += self.weight * (1.0 + min(max(lift, 0.0) / LIFT_MARGIN_M, 1.0)) / 2.0
+        if self.enclose_weight and self.enclosed():
+            phi += self.enclose_weight
+        return phi
+
+    def enclosed(self) -> bool:
+        """Whether the log's axis crosses the claws' closing plane inside their closed envelope
+        (the geometric part of the env's `is_grasping`): a grip deep in the claws, not in their tips."""
+        crane = self.env.unwrapped
+        physics = crane.physics
+        d = physics.data
+        rot = d.xmat[physics.grapple_body].reshape(3, 3)
+        origin = d.xpos[physics.grapple_body]
+        axis = d.xmat[physics.log_body].reshape(3, 3)[:, 0]
+        cos = float(axis @ rot[:, 0])
+        if abs(cos) < ENCLOSE_MIN_COS:
+            return False
+        along = float((origin - physics.log_pos) @ rot[:, 0]) / cos
+        if abs(along) > crane.log_length_m / 2:
+            return False
+        p = rot.T @ (physics.log_pos + along * axis - origin)
+        return abs(p[1]) <= ENCLOSE_HALF_WIDTH_M and ENCLOSE_Z_M[0] <= p[2] <= ENCLOSE_Z_M[1]
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)

@@ -94,6 +94,10 @@ class TrainConfig:
     # Weight of its miss term: a grapple closed away from the log costs up to this much potential
     # (`GraspPotential`'s `miss_weight`; not in the paper). Needs grasp_shaping's wrapper; 0: off.
     miss_shaping: float = 20.0
+    # Potential of a log gripped deep in the claws (both claws on it, its axis inside the closed
+    # envelope), on top of the grasp potential's contact and lift (`GraspPotential`'s
+    # `enclose_weight`; not in the paper): a tip grip earns none of it. Training envs only; 0: off.
+    enclose_shaping: float = 0.0
     # Reward of the step that ends a training episode in a failure (bunk stake, force at a range
     # limit, instability), on top of the env's forfeit (`cranebench.rewards.FailurePenalty`; not in
     # the paper; the success reward is 100). Training envs only; 0: off.
@@ -189,6 +193,7 @@ class TrainConfig:
             (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
             (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
             (self.failure_penalty >= 0, f"failure_penalty must not be negative, got {self.failure_penalty}"),
+            (self.enclose_shaping >= 0, f"enclose_shaping must not be negative, got {self.enclose_shaping}"),
             (self.start_jitter >= 0, f"start_jitter must not be negative, got {self.start_jitter}"),
             (self.claw_plane_from >= 0, f"claw_plane_from must not be negative, got {self.claw_plane_from}"),
             (self.train_time_limit_s >= 0, f"train_time_limit_s must not be negative, got {self.train_time_limit_s}"),
@@ -262,7 +267,7 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
     perturbation objects) and `randomized` `config.randomized()`; the training-only wrappers
     (grasp potential, time limit) follow `config`."""
     grasp_shaping, miss_shaping, time_limit_s = config.grasp_shaping, config.miss_shaping, config.train_time_limit_s
-    failure_penalty = config.failure_penalty
+    failure_penalty, enclose_shaping = config.failure_penalty, config.enclose_shaping
 
     def thunk():
         if randomized:
@@ -274,10 +279,10 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
             from cranebench.env import CraneGraspEnv
 
             env = CraneGraspEnv(lesson=lesson, **kwargs)
-        if grasp_shaping or miss_shaping:
+        if grasp_shaping or miss_shaping or enclose_shaping:
             from cranebench.rewards import GraspPotential
 
-            env = GraspPotential(env, grasp_shaping, config.gamma, miss_shaping)
+            env = GraspPotential(env, grasp_shaping, config.gamma, miss_shaping, enclose_shaping)
         if failure_penalty:
             from cranebench.rewards import FailurePenalty
 

@@ -103,3 +103,28 @@ def test_failure_penalty_charges_the_failing_step_only():
     assert info["termination"] == "success"
     with pytest.raises(ValueError, match="failure penalty must not be negative"):
         FailurePenalty(CraneGraspEnv(), -1.0)
+
+
+def test_enclose_potential_tells_a_deep_grip_from_a_tip_grip():
+    """At the scripted controller's success the log lies inside the claws' closed envelope and earns
+    the enclose potential; the same grip with the log moved 10 cm down the grapple's axis, into the
+    claw tips (as a too-high close leaves it, `reports/training-ablation/`, session 10), earns none."""
+    import mujoco
+
+    env = GraspPotential(CraneGraspEnv(), 0.0, 0.99, 0.0, enclose_weight=20.0)
+    controller = ScriptedController(env.unwrapped.model)
+    obs, _ = env.reset(seed=0)
+    controller.reset()
+    while True:
+        obs, _, terminated, truncated, info = env.step(controller.predict(obs))
+        if terminated or truncated:
+            break
+    assert info["termination"] == "success" and env.enclosed() and env.potential() == 20.0
+    physics = env.unwrapped.physics
+    down = -physics.data.xmat[physics.grapple_body].reshape(3, 3)[:, 2]  # the grapple's -z, world frame
+    a = physics.log_qpos
+    physics.data.qpos[a:a + 3] += 0.10 * down
+    mujoco.mj_forward(physics.model, physics.data)
+    assert not env.enclosed()
+    with pytest.raises(ValueError, match="enclose shaping weight must not be negative"):
+        GraspPotential(CraneGraspEnv(), 0.0, 0.99, enclose_weight=-1.0)
