@@ -632,13 +632,14 @@ def _demo_samples(run_dir: Path) -> int:
 
 def _check_weights(config: TrainConfig, ref) -> None:
     """Refuse (ValueError) an init=weights run whose network the demonstrator's weights do not fit."""
-    from stable_baselines3.common.save_util import load_from_zip_file
-
     from cranebench.observation import FRAME_SIZE
+    from cranebench.policies import _load_sb3_policy
 
-    data, _, _ = load_from_zip_file(ref.model_path, device="cpu", print_system_info=False, load_data=True)
-    theirs = (tuple(data["observation_space"].shape), tuple((data.get("policy_kwargs") or {}).get("net_arch", ())),
-              bool(data.get("use_sde", False)))
+    policy = _load_sb3_policy(ref.model_path)
+    if policy is None:
+        raise ValueError(f"init=weights: {config.demo_policy!r} is not a plain SB3 actor-critic policy; "
+                         "use init=policy to clone it instead")
+    theirs = (tuple(policy.observation_space.shape), tuple(policy.net_arch), bool(policy.use_sde))
     ours = ((config.n_stack * FRAME_SIZE,), tuple(config.net_arch), config.use_sde)
     if theirs != ours:
         raise ValueError(f"init=weights: {config.demo_policy!r} has observations {theirs[0]}, net_arch "
