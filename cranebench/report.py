@@ -275,7 +275,10 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         elif cfg.get("init") == "policy":
             start = f"behaviour clone of the trained policy {cfg.get('demo_policy')}, then PPO {where}"
         elif cfg.get("init") == "weights":
-            start = f"the trained policy {cfg.get('demo_policy')}'s own weights, then PPO {where}"
+            start = f"the trained policy {cfg.get('demo_policy')}'s own weights"
+            if cfg.get("aim_depth_m"):
+                start += f", aimed {cfg['aim_depth_m'] * 100:g} cm deeper"
+            start += f", then PPO {where}"
         else:
             start = f"PPO from random weights {where}"
         if cfg.get("lesson_mix"):

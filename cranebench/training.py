@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import signal
 import time
@@ -141,6 +142,12 @@ class TrainConfig:
     # (its exploration noise; less noise than it trained with makes the stochastic policy that PPO
     # improves closer to the deterministic one that is evaluated).
     reset_log_std: bool = False
+    # With init="weights": move the start network's input biases so that it acts exactly as the
+    # demonstrator would if the observed log lay `aim_depth_m` lower (its raw height lower, the boom
+    # tip's height above it higher, in every stacked frame): a deeper grasp. Not in the paper: the
+    # demonstration-initialized policies close above a log seen too high and do not lower again
+    # (README, "Why two-radius noise costs"). PPO trains on from there.
+    aim_depth_m: float = 0.0
     demo_episodes: int = 600
     bc_epochs: int = 40
     value_warmup_rollouts: int = 0  # rollouts that train only the value function, the policy held
@@ -184,6 +191,10 @@ class TrainConfig:
             (self.init in INITS, f"init must be one of {', '.join(INITS)}, got {self.init!r}"),
             (not self.reset_log_std or self.init == "weights",
              f"reset_log_std resets the log std of init=weights, got init={self.init}"),
+            (not self.aim_depth_m or self.init == "weights",
+             f"aim_depth_m shifts the start network of init=weights, got init={self.init}"),
+            (math.isfinite(self.aim_depth_m) and abs(self.aim_depth_m) <= 0.5,
+             f"aim_depth_m must be a depth in metres within [-0.5, 0.5], got {self.aim_depth_m}"),
             (self.init not in ("policy", "weights") or bool(self.demo_policy),
              f"init={self.init} needs the demonstrating policy: --set demo_policy=NAME (a name in policies/ or a folder)"),
             (self.demo_profile in PROFILES,
@@ -666,8 +677,31 @@ def _load_weights(config: TrainConfig, model, venv, run_dir: Path) -> None:
     with open(ref.norm_path, "rb") as f:
         source = pickle.load(f)
     venv.obs_rms = source.obs_rms.copy()
+    if config.aim_depth_m:
+        aim_deeper(model.policy, venv, config.n_stack, config.aim_depth_m)
     _write_json(run_dir / DEMO_FILE, {"policy": config.demo_policy, "policy_sha256": ref.sha256, "init": "weights",
-                                      "samples": 0, "obs_count": float(source.obs_rms.count)})
+                                      "samples": 0, "obs_count": float(source.obs_rms.count),
+                                      "aim_depth_m": config.aim_depth_m})
+
+
+def aim_deeper(policy, venv, n_stack: int, depth_m: float) -> None:
+    """Shift the first layer of `policy`'s actor and critic so that, on observations normalized by
+    `venv`'s statistics, they act as before on the same observation with the log `depth_m` lower:
+    `log_z - depth_m` and `tip_dz + depth_m` in each of the `n_stack` frames. Exact wherever the
+    shifted input is not clipped by the normalization (`clip_obs`, 10 standard deviations)."""
+    import torch
+
+    from cranebench.observation import COLUMN_NAMES, FRAME_SIZE
+
+    raw = np.zeros(n_stack * FRAME_SIZE)
+    for k in range(n_stack):
+        raw[k * FRAME_SIZE + COLUMN_NAMES.index("log_z")] = -depth_m
+        raw[k * FRAME_SIZE + COLUMN_NAMES.index("tip_dz")] = depth_m
+    shift = torch.as_tensor(raw / np.sqrt(venv.obs_rms.var + venv.epsilon), dtype=torch.float32)
+    with torch.no_grad():
+        for net in (policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net):
+            first = net[0]
+            first.bias += first.weight @ shift
 
 
 def _clone_demonstrator(config: TrainConfig, model, venv, lesson: int, run_dir: Path) -> None:

@@ -307,6 +307,48 @@ def test_weights_init_can_restart_the_exploration_noise(tmp_path):
         TrainConfig(init="scripted", reset_log_std=True).validate()
 
 
+def test_aim_depth_makes_the_start_network_act_as_on_a_log_seen_that_much_lower():
+    """`aim_depth_m`: the shifted actor and critic give, on an observation, what the demonstrator's
+    give on the same observation with the log 6 cm lower (raw height down, tip height above it up,
+    in all 8 frames); the shift moves the actions, so the check can fail."""
+    import copy
+
+    import torch
+
+    from cranebench.observation import COLUMN_NAMES, FRAME_SIZE
+    from cranebench.policies import _load_sb3_policy
+    from cranebench.training import aim_deeper
+
+    ref = resolve("AR-seed2")
+    policy = _load_sb3_policy(ref.model_path)
+    with open(ref.norm_path, "rb") as f:
+        norm = pickle.load(f)
+    rms = norm.obs_rms
+    obs = rms.mean + np.sqrt(rms.var) * np.random.default_rng(0).standard_normal((64, rms.mean.size))
+    lower = obs.copy()
+    for k in range(8):
+        lower[:, k * FRAME_SIZE + COLUMN_NAMES.index("log_z")] -= 0.06
+        lower[:, k * FRAME_SIZE + COLUMN_NAMES.index("tip_dz")] += 0.06
+
+    def normalized(o):
+        return torch.as_tensor(np.clip((o - rms.mean) / np.sqrt(rms.var + norm.epsilon), -10, 10), dtype=torch.float32)
+
+    deeper = copy.deepcopy(policy)
+    aim_deeper(deeper, norm, 8, 0.06)
+    with torch.no_grad():
+        want = policy.get_distribution(normalized(lower)).distribution.mean
+        got = deeper.get_distribution(normalized(obs)).distribution.mean
+        before = policy.get_distribution(normalized(obs)).distribution.mean
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+        torch.testing.assert_close(deeper.predict_values(normalized(obs)), policy.predict_values(normalized(lower)),
+                                   rtol=0, atol=1e-4)
+    assert (before - want).abs().max() > 0.01
+    with pytest.raises(ValueError, match="aim_depth_m shifts the start network of init=weights, got init=scripted"):
+        TrainConfig(init="scripted", aim_depth_m=0.06).validate()
+    with pytest.raises(ValueError, match=r"aim_depth_m must be a depth in metres within \[-0.5, 0.5\], got 2.0"):
+        TrainConfig(init="weights", demo_policy="AR-seed2", aim_depth_m=2.0).validate()
+
+
 def test_weights_init_refuses_a_network_that_does_not_fit():
     with pytest.raises(ValueError, match=r"init=weights: 'T-seed2' has observations \(240,\), net_arch \[256, 256, 256\]"):
         TrainConfig(init="weights", demo_policy="T-seed2", net_arch=(32, 32)).validate()
