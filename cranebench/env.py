@@ -452,7 +452,6 @@ class CraneGraspEnv(gym.Env):
         `contact_flags` are the current contacts' classification, computed when not given.
         """
         physics = self.physics
-        d = physics.data
         if physics.qpos.item(self._q6_qpos) > physics.closed_q6_m:
             return False
         log_pos = physics.log_pos
@@ -462,6 +461,15 @@ class CraneGraspEnv(gym.Env):
             contact_flags = physics.contacts()[0]
         if contact_flags & LOG_SUPPORT or contact_flags & BOTH_CLAWS != BOTH_CLAWS:
             return False
+        return self.is_enclosed()
+
+    def is_enclosed(self) -> bool:
+        """Condition 4 of `is_grasping`: the log's axis crosses the claws' closing plane within the
+        log's length, at most 60 deg from its normal, inside the closed envelope (a grip deep in
+        the claws, not in their tips)."""
+        physics = self.physics
+        d = physics.data
+        log_pos = physics.log_pos
         rot = d.xmat[physics.grapple_body].reshape(3, 3)
         origin = d.xpos[physics.grapple_body]
         axis = d.xmat[physics.log_body].reshape(3, 3)[:, 0]

@@ -33,7 +33,7 @@ import math
 
 import gymnasium as gym
 
-from cranebench.env import ENCLOSE_HALF_WIDTH_M, ENCLOSE_MIN_COS, ENCLOSE_Z_M, LIFT_MARGIN_M
+from cranebench.env import LIFT_MARGIN_M
 from cranebench.model import LOG_RADIUS_M
 from cranebench.observation import TERMINATIONS
 from cranebench.physics import BOTH_CLAWS
@@ -107,22 +107,8 @@ class GraspPotential(gym.Wrapper):
         return phi
 
     def enclosed(self) -> bool:
-        """Whether the log's axis crosses the claws' closing plane inside their closed envelope
-        (the geometric part of the env's `is_grasping`): a grip deep in the claws, not in their tips."""
-        crane = self.env.unwrapped
-        physics = crane.physics
-        d = physics.data
-        rot = d.xmat[physics.grapple_body].reshape(3, 3)
-        origin = d.xpos[physics.grapple_body]
-        axis = d.xmat[physics.log_body].reshape(3, 3)[:, 0]
-        cos = float(axis @ rot[:, 0])
-        if abs(cos) < ENCLOSE_MIN_COS:
-            return False
-        along = float((origin - physics.log_pos) @ rot[:, 0]) / cos
-        if abs(along) > crane.log_length_m / 2:
-            return False
-        p = rot.T @ (physics.log_pos + along * axis - origin)
-        return abs(p[1]) <= ENCLOSE_HALF_WIDTH_M and ENCLOSE_Z_M[0] <= p[2] <= ENCLOSE_Z_M[1]
+        """Whether the log lies deep in the claws (`CraneGraspEnv.is_enclosed`), not in their tips."""
+        return self.env.unwrapped.is_enclosed()
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
