@@ -162,9 +162,11 @@ class TrainConfig:
     vec_env: str = "shared"
     workers: int = 2  # processes of the batched and shared vec envs
     # Torch threads during PPO's update (the rollout's forward passes keep 1, beside the workers).
-    # 2 make the update alone 1.6x faster on this 2-core machine, but a whole run no faster (0.77-1.04x
-    # of 1 thread with the shared vec env, `benchmarks/train_throughput.py`), so 1.
-    update_threads: int = 1
+    # 2 make the update 1.6-1.8x faster on this 2-core machine (65-88 against 117-121 us per agent
+    # step) and a whole run 1.00-1.37x faster (`benchmarks/train_throughput.py`). The thread count
+    # changes the update's float rounding (its sums split in two), not its algorithm: a run is the
+    # same bit for bit only at the same count, so the runs made with 1 say so in their `reproduce`.
+    update_threads: int = 2
     device: str = "cpu"
     # A folder for TensorBoard event files of SB3's logger (under it, one folder per run name); "": none.
     # SB3's logger always writes sb3_log.csv in the run folder.
