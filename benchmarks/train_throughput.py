@@ -8,7 +8,10 @@ what that split allows on 2 cores at best: 2 / (env time + learner time) per age
 of a perfect overlap of env and learner over both cores.
 
     python benchmarks/train_throughput.py [--steps 81920] [--envs 16] [--vec-env dummy batched shared subproc]
-                                          [--update-threads 1 2] [--rounds 1]
+                                          [--update-threads 1 2] [--forward lean sb3] [--rounds 1]
+
+`--forward sb3` runs the rollout on SB3's own `ActorCriticPolicy.forward` instead of
+`cranebench.training.lean_rollout_forward` (the same numbers, bit for bit), to time what it saves.
 
 Every other setting is `cranebench train`'s default (16 envs x 512 decisions per rollout, batches
 of 1,024, 5 epochs; `--envs` keeps the rollout's 8,192 decisions); no checkpoint evaluation.
@@ -79,7 +82,7 @@ def ceiling(config: TrainConfig, steps: int) -> float:
     return _steady(clock.rows)
 
 
-def ours(config: TrainConfig) -> tuple[float, float, float]:
+def ours(config: TrainConfig, forward: str = "lean") -> tuple[float, float, float]:
     """Steady agent steps/s of `cranebench train`, and the shares of its wall time spent inside the
     vec env's step and reset (the env's work, timed on the run's own trajectory) and inside PPO's
     update."""
@@ -123,6 +126,9 @@ def ours(config: TrainConfig) -> tuple[float, float, float]:
 
     training.make_vec_env = make_timed
     PPO.train = timed_update
+    lean = training.lean_rollout_forward
+    if forward == "sb3":
+        training.lean_rollout_forward = lambda policy: False
     try:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
@@ -133,6 +139,7 @@ def ours(config: TrainConfig) -> tuple[float, float, float]:
     finally:
         training.make_vec_env = make
         PPO.train = update
+        training.lean_rollout_forward = lean
     return _steady(rows), timed[0].seconds / total, update_seconds[0] / total
 
 
@@ -143,6 +150,8 @@ def main() -> None:
     parser.add_argument("--vec-env", nargs="+", default=["dummy", "shared"])
     parser.add_argument("--update-threads", nargs="+", type=int, default=[1, 2],
                         help="torch threads during PPO's update (the rollout keeps 1)")
+    parser.add_argument("--forward", nargs="+", choices=["lean", "sb3"], default=["lean"],
+                        help="the rollout's policy forward: cranebench's lean one or SB3's own")
     default = TrainConfig()
     rollout = default.n_envs * default.n_steps
     parser.add_argument("--envs", type=int, default=default.n_envs,
@@ -154,17 +163,17 @@ def main() -> None:
     print(f"{args.envs} envs x {n_steps} steps per rollout, {args.rounds} round(s), interleaved")
     from dataclasses import replace
 
-    variants = [(vec, threads) for vec in args.vec_env for threads in args.update_threads]
+    variants = [(vec, threads, fwd) for vec in args.vec_env for threads in args.update_threads for fwd in args.forward]
     ratios: dict = {v: [] for v in variants}
     rates: dict = {v: [] for v in variants}
     for r in range(args.rounds):
         top = ceiling(base, args.steps)
         print(f"round {r + 1}: SB3 PPO on a trivial env, 1 thread (ceiling): {top:8.0f} agent steps/s")
-        for vec, threads in variants:
-            rate, env_share, update_share = ours(replace(base, vec_env=vec, update_threads=threads))
-            rates[(vec, threads)].append(rate)
-            ratios[(vec, threads)].append(rate / top)
-            print(f"  cranebench train, {vec:8s} vec env, {threads} update threads: {rate:8.0f} agent steps/s  "
+        for vec, threads, fwd in variants:
+            rate, env_share, update_share = ours(replace(base, vec_env=vec, update_threads=threads), fwd)
+            rates[(vec, threads, fwd)].append(rate)
+            ratios[(vec, threads, fwd)].append(rate / top)
+            print(f"  cranebench train, {vec:8s} vec env, {threads} update threads, {fwd} forward: {rate:8.0f} agent steps/s  "
                   f"({rate / top:.2f} x ceiling); in the vec env {env_share / rate * 1e6:.0f} us, in PPO's update "
                   f"{update_share / rate * 1e6:.0f} us per agent step")
             if vec == "dummy":  # one process: the env's and the learner's times add up
@@ -176,8 +185,8 @@ def main() -> None:
     first = variants[0]
     for v in variants:
         rel = np.median(np.array(rates[v]) / np.array(rates[first]))
-        print(f"  {v[0]:8s} vec env, {v[1]} update threads: {np.median(rates[v]):8.0f} agent steps/s, "
-              f"{np.median(ratios[v]):.2f} x ceiling, {rel:.2f} x {first[0]} with {first[1]} thread(s)")
+        print(f"  {v[0]:8s} vec env, {v[1]} update threads, {v[2]} forward: {np.median(rates[v]):8.0f} agent steps/s, "
+              f"{np.median(ratios[v]):.2f} x ceiling, {rel:.2f} x {first[0]} with {first[1]} thread(s), {first[2]} forward")
 
 
 if __name__ == "__main__":

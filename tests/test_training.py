@@ -405,3 +405,32 @@ def test_the_update_runs_on_update_threads_and_the_rollout_on_one(tmp_path, monk
     train(TrainConfig(name="threads", steps=256, update_threads=2, **TINY), policies_dir=tmp_path)
     assert seen == {"update": {2}, "rollout": {1}}
     assert torch.get_num_threads() == 1  # and back to 1 when training ends
+
+
+def test_the_lean_rollout_forward_is_sb3s_forward_bit_for_bit():
+    """PPO's rollout draws the same actions, values and log probabilities through
+    `lean_rollout_forward` as through SB3's `ActorCriticPolicy.forward`, from the same seed."""
+    import torch
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from cranebench.training import lean_rollout_forward
+
+    env = CraneGraspEnv()
+    torch.manual_seed(3)
+    policy = ActorCriticPolicy(env.observation_space, env.action_space, lambda _: 1e-4,
+                               net_arch=[64, 64], activation_fn=torch.nn.ReLU, log_std_init=-0.7)
+    obs = torch.as_tensor(np.random.default_rng(0).standard_normal((16, env.observation_space.shape[0]), np.float32))
+    outputs = {}
+    for lean in (False, True):
+        if lean:
+            assert lean_rollout_forward(policy)
+        torch.manual_seed(11)
+        with torch.no_grad():
+            outputs[lean] = [policy(obs), policy(obs[:5]), policy(obs, deterministic=True)]
+    for sb3, ours in zip(outputs[False], outputs[True]):
+        for a, b in zip(sb3, ours):
+            assert a.shape == b.shape and torch.equal(a, b)
+    assert not torch.equal(outputs[True][0][0], outputs[True][2][0])  # sampled, not the mean
+    # Anything but a plain Gaussian policy keeps SB3's own forward.
+    sde = ActorCriticPolicy(env.observation_space, env.action_space, lambda _: 1e-4, net_arch=[8], use_sde=True)
+    assert not lean_rollout_forward(sde) and "forward" not in vars(sde)
