@@ -229,6 +229,51 @@ def _training_meta(policies_dir: Path, name: str) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+def _parent_run(parent: str, policies_dir: Path) -> Path | None:
+    """The run folder of `demo_policy` PARENT as training resolved it: a policy name (this report's
+    policies folder, then the user's and the package's) or a path (from here, then from the package's
+    checkout, where committed runs such as `checkpoints/ablation/RUN` live)."""
+    from cranebench.policies import PACKAGE_POLICIES_DIR, POLICIES_DIR
+
+    for folder in (policies_dir / parent, POLICIES_DIR / parent, PACKAGE_POLICIES_DIR / parent, Path(parent),
+                   PACKAGE_POLICIES_DIR.parent / parent):
+        if (folder / "config.json").exists():
+            return folder
+    return None
+
+
+def training_lineage(policies_dir: Path, name: str) -> list[tuple[str, dict, dict]]:
+    """(label, config, metadata) of the policy `name`, then of each run it started from, oldest
+    last: a run that starts from another's weights (`init=weights`) or clones its actions
+    (`init=policy`) needs that run's training too. Ends where a run starts otherwise, or where
+    its parent's folder is not found (then the last entry has an empty config, labelled by name)."""
+    chain: list[tuple[str, dict, dict]] = []
+    folder: Path | None = policies_dir / name
+    label, seen = name, set()
+    while True:
+        if folder is None or not (folder / "config.json").exists() or folder.resolve() in seen:
+            if chain:
+                chain.append((label, {}, {}))
+            return chain
+        seen.add(folder.resolve())
+        cfg = json.loads((folder / "config.json").read_text())["config"]
+        meta_path = folder / "metadata.json"
+        chain.append((label, cfg, json.loads(meta_path.read_text()) if meta_path.exists() else {}))
+        parent = cfg.get("demo_policy") if cfg.get("init") in ("weights", "policy") else None
+        if not parent:
+            return chain
+        folder, label = _parent_run(str(parent), policies_dir), str(parent)
+
+
+def _lineage_totals(chain: list[tuple[str, dict, dict]]) -> tuple[int, float, int, bool]:
+    """PPO steps, wall time (s) and demonstration samples over a lineage, and whether every run
+    in it was found with its metadata."""
+    steps = sum(int(m.get("steps", 0)) for _, _, m in chain)
+    wall = sum(float(m.get("wall_time_s", 0.0)) for _, _, m in chain)
+    demo = sum(int(m.get("demo_samples", 0) or 0) for _, _, m in chain)
+    return steps, wall, demo, all("steps" in m for _, _, m in chain)
+
+
 # -- tables ----------------------------------------------------------------------------------
 def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path) -> tuple[list[str], list[list[str]]]:
     nominal = {e.policy: e for e in evals if e.condition == "nominal"}
@@ -244,7 +289,11 @@ def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path
         energy = float(ok["energy_q1_q4_J"].mean()) if k else math.nan
         meta = _training_meta(policies_dir, name)
         steps = meta.get("steps")
-        if steps and meta.get("demo_samples"):
+        chain = training_lineage(policies_dir, name)
+        if steps and len(chain) > 1:  # the runs it started from trained too
+            total, _, demo, complete = _lineage_totals(chain)
+            steps = f"{total:,}{'' if complete else '+'} over {len(chain)} runs" + (f" + {demo:,} demo" if demo else "")
+        elif steps and meta.get("demo_samples"):
             steps = f"{steps:,} + {meta['demo_samples']:,} demo"
         counterpart = paper_counterpart(name)
         paper = PAPER_PERFORMANCE.get(counterpart)
@@ -314,6 +363,16 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
                           f"far ({minutes}) of a {meta['planned_steps']:,}-step run")
             else:
                 budget = f"the best checkpoint at {meta['steps']:,} of a {meta['run_steps']:,}-step run ({minutes})"
+        chain = training_lineage(policies_dir, name)
+        if len(chain) > 1:
+            parts = []
+            for label, _, m in chain[1:]:
+                parts.append(f"{label} ({m['steps']:,} steps, {m.get('wall_time_s', 0.0) / 60:.0f} min)" if "steps" in m
+                             else f"{label} (not found)")
+            total, wall, demo, complete = _lineage_totals(chain)
+            budget += (f"; started from {' <- '.join(parts)}: {total:,} PPO steps in {wall / 60:.0f} min in all"
+                       + (f" and {demo:,} demonstration samples" if demo else "")
+                       + ("" if complete else ", and more not found"))
         lines.append(f"{name}: {start}; {reward}; seed {cfg.get('seed')}; {budget}")
     return lines
 

@@ -563,3 +563,34 @@ def test_figures_split_into_chunks_of_about_equal_size():
     assert [len(c) for c in _chunks(list(range(11)), 9)] == [6, 5]  # not 9 panels and then 2
     assert [len(c) for c in _chunks(list(range(9)), 9)] == [9] and _chunks([], 6) == [[]]
     assert sum(_chunks(list(range(13)), 6), []) == list(range(13))
+
+
+def test_a_policy_started_from_another_counts_the_training_of_its_whole_lineage(tmp_path, store):
+    """A run from another's weights (init=weights) or its clone (init=policy) needs that run's
+    training too: the report names each run it started from and adds their steps and minutes."""
+    from cranebench.report import load_store, performance_rows, training_lineage, training_origins
+
+    frames, out, _ = store
+    runs = {"P": ({"init": "scripted", "demo_profile": "fast"}, 600_000, 1200.0, 170_000),
+            "C": ({"init": "weights", "demo_policy": "P", "aim_depth_m": 0.045}, 400_000, 600.0, 0),
+            "A": ({"init": "weights", "demo_policy": str(tmp_path / "runs" / "C")}, 200_000, 300.0, 0)}
+    for name, (cfg, steps, wall, demo) in runs.items():
+        run = tmp_path / ("runs" if name == "C" else "") / name
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"config": {**cfg, "seed": 1, "start_lesson": 41}}))
+        (run / "metadata.json").write_text(json.dumps({"steps": steps, "wall_time_s": wall, "n_lessons": 42,
+                                                       "demo_samples": demo}))
+    assert [label for label, _, _ in training_lineage(tmp_path, "A")] == ["A", str(tmp_path / "runs" / "C"), "P"]
+    line = training_origins(tmp_path, ["A"])[0]
+    assert line.endswith(f"seed 1; 200,000 PPO steps in 5 min; started from {tmp_path / 'runs' / 'C'} (400,000 steps, "
+                         "10 min) <- P (600,000 steps, 20 min): 1,200,000 PPO steps in 35 min in all and 170,000 "
+                         "demonstration samples"), line
+    header, rows = performance_rows(load_store(out.parent), "A", tmp_path)
+    assert {r[0]: r[header.index("training steps")] for r in rows}["A"] == "1,200,000 over 3 runs + 170,000 demo"
+    # A parent that is nowhere to be found ends the lineage, and the totals say they are partial.
+    (tmp_path / "P" / "config.json").write_text(json.dumps({"config": {"init": "weights", "demo_policy": "gone"}}))
+    assert training_origins(tmp_path, ["A"])[0].endswith(
+        "<- P (600,000 steps, 20 min) <- gone (not found): 1,200,000 PPO steps in 35 min in all and 170,000 "
+        "demonstration samples, and more not found")
+    header, rows = performance_rows(load_store(out.parent), "A", tmp_path)
+    assert {r[0]: r[header.index("training steps")] for r in rows}["A"] == "1,200,000+ over 4 runs + 170,000 demo"
