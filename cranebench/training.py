@@ -791,4 +791,6 @@ def train_seeds(config: TrainConfig, seeds: list[int], policies_dir: Path = RUNS
     ray_init(address)
     task = ray.remote(num_cpus=1, max_retries=3)(train_or_resume)
     policies_dir = Path(policies_dir).resolve()  # workers share the driver's file system
-    return ray.get([task.remote(dataclasses.replace(c, vec_env="dummy"), policies_dir, command) for c in configs])
+    # One core per task: its envs in-process and its update on one thread (the run's config says so).
+    one_core = {"vec_env": "dummy", "update_threads": 1}
+    return ray.get([task.remote(dataclasses.replace(c, **one_core), policies_dir, command) for c in configs])

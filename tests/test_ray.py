@@ -65,3 +65,7 @@ def test_one_training_run_per_seed(local_ray, tmp_path):
     for d, seed in zip(dirs, (1, 2)):
         meta = json.loads((Path(d) / "metadata.json").read_text())
         assert meta["seed"] == seed and meta["steps"] == 128
+        # A task has one core: in-process envs and a one-thread update, which its reproduce command keeps.
+        recorded = json.loads((Path(d) / "config.json").read_text())
+        assert recorded["config"]["vec_env"] == "dummy" and recorded["config"]["update_threads"] == 1
+        assert "--set update_threads=1" in recorded["reproduce"]
