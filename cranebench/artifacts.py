@@ -20,6 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 
 POLICIES_DIR = Path("policies")  # the shipped policies (written only by scripts/ship_policy.py)
+PACKAGE_POLICIES_DIR = Path(__file__).resolve().parent.parent / POLICIES_DIR  # this checkout's shipped policies
 RUNS_DIR = Path("runs")  # where `cranebench train` writes its runs unless told otherwise
 MODEL_FILE = "model.zip"
 NORM_FILE = "vecnormalize.pkl"

@@ -27,9 +27,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cranebench.artifacts import PACKAGE_POLICIES_DIR, POLICIES_DIR
+
 BUILTIN = ("scripted", "random")
-POLICIES_DIR = Path("policies")
-PACKAGE_POLICIES_DIR = Path(__file__).resolve().parent.parent / "policies"
 CONTROLLER_SPEC = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*$")  # package.module:Name
 
 

@@ -233,7 +233,7 @@ def _parent_run(parent: str, policies_dir: Path) -> Path | None:
     """The run folder of `demo_policy` PARENT as training resolved it: a policy name (this report's
     policies folder, then the user's and the package's) or a path (from here, then from the package's
     checkout, where committed runs such as `checkpoints/ablation/RUN` live)."""
-    from cranebench.policies import PACKAGE_POLICIES_DIR, POLICIES_DIR
+    from cranebench.artifacts import PACKAGE_POLICIES_DIR, POLICIES_DIR
 
     for folder in (policies_dir / parent, POLICIES_DIR / parent, PACKAGE_POLICIES_DIR / parent, Path(parent),
                    PACKAGE_POLICIES_DIR.parent / parent):
