@@ -162,7 +162,7 @@ class TrainConfig:
     vec_env: str = "shared"
     workers: int = 2  # processes of the batched and shared vec envs
     # Torch threads during PPO's update (the rollout's forward passes keep 1, beside the workers).
-    # 2 make the update 1.6-1.8x faster on this 2-core machine (65-88 against 117-121 us per agent
+    # 2 make the update 1.5-1.8x faster on this 2-core machine (56-99 against 97-150 us per agent
     # step) and a whole run 1.00-1.37x faster (`benchmarks/train_throughput.py`). The thread count
     # changes the update's float rounding (its sums split in two), not its algorithm: a run is the
     # same bit for bit only at the same count, so the runs made with 1 say so in their `reproduce`.
