@@ -257,8 +257,7 @@ def training_lineage(policies_dir: Path, name: str) -> list[tuple[str, dict, dic
             return chain
         seen.add(folder.resolve())
         cfg = json.loads((folder / "config.json").read_text())["config"]
-        meta_path = folder / "metadata.json"
-        chain.append((label, cfg, json.loads(meta_path.read_text()) if meta_path.exists() else {}))
+        chain.append((label, cfg, _training_meta(folder.parent, folder.name)))
         parent = cfg.get("demo_policy") if cfg.get("init") in ("weights", "policy") else None
         if not parent:
             return chain
