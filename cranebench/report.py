@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cranebench.artifacts import CONFIG_FILE, META_FILE
 from cranebench.identity import __version__
 from cranebench.perturbations import PerturbationError, presets
 from cranebench.stats import (
@@ -225,7 +226,7 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 
 def _training_meta(policies_dir: Path, name: str) -> dict:
-    path = policies_dir / name / "metadata.json"
+    path = policies_dir / name / META_FILE
     return json.loads(path.read_text()) if path.exists() else {}
 
 
@@ -237,7 +238,7 @@ def _parent_run(parent: str, policies_dir: Path) -> Path | None:
 
     for folder in (policies_dir / parent, POLICIES_DIR / parent, PACKAGE_POLICIES_DIR / parent, Path(parent),
                    PACKAGE_POLICIES_DIR.parent / parent):
-        if (folder / "config.json").exists():
+        if (folder / CONFIG_FILE).exists():
             return folder
     return None
 
@@ -251,12 +252,12 @@ def training_lineage(policies_dir: Path, name: str) -> list[tuple[str, dict, dic
     folder: Path | None = policies_dir / name
     label, seen = name, set()
     while True:
-        if folder is None or not (folder / "config.json").exists() or folder.resolve() in seen:
+        if folder is None or not (folder / CONFIG_FILE).exists() or folder.resolve() in seen:
             if chain:
                 chain.append((label, {}, {}))
             return chain
         seen.add(folder.resolve())
-        cfg = json.loads((folder / "config.json").read_text())["config"]
+        cfg = json.loads((folder / CONFIG_FILE).read_text())["config"]
         chain.append((label, cfg, _training_meta(folder.parent, folder.name)))
         parent = cfg.get("demo_policy") if cfg.get("init") in ("weights", "policy") else None
         if not parent:
@@ -308,7 +309,7 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
     """One line per trained policy: how it started, its reward, seed and budget."""
     lines = []
     for name in names:
-        cfg_path = policies_dir / name / "config.json"
+        cfg_path = policies_dir / name / CONFIG_FILE
         if not cfg_path.exists():
             continue
         cfg = json.loads(cfg_path.read_text())["config"]
@@ -746,7 +747,7 @@ def learning_runs(policies_dir: Path, names: list[str]) -> list[Path]:
 def _run_info(run: Path) -> dict:
     """A run's log, settings, and whether it went through the curriculum."""
     log = pd.read_csv(run / "train_log.csv")
-    cfg_path, meta_path = run / "config.json", run / "metadata.json"
+    cfg_path, meta_path = run / CONFIG_FILE, run / META_FILE
     cfg = json.loads(cfg_path.read_text()).get("config", {}) if cfg_path.exists() else {}
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     lessons = sorted(log["lesson"].dropna().unique()) if "lesson" in log and len(log) else []
