@@ -135,6 +135,9 @@ class CraneGraspEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(1 / (TIME_STEP_S * ACTION_REPEAT))}
 
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(1 / (TIME_STEP_S * ACTION_REPEAT))}
+
     def __init__(
         self,
         lesson: int | None = None,
