@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cranebench.artifacts import CONFIG_FILE, META_FILE
+from cranebench.artifacts import CONFIG_FILE, LOG_FILE, META_FILE
 from cranebench.identity import __version__
 from cranebench.perturbations import PerturbationError, presets
 from cranebench.stats import (
@@ -225,8 +225,9 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def _training_meta(policies_dir: Path, name: str) -> dict:
-    path = policies_dir / name / META_FILE
+def _training_meta(run: Path) -> dict:
+    """A run folder's `metadata.json`, or {} where it has none (a run still training)."""
+    path = run / META_FILE
     return json.loads(path.read_text()) if path.exists() else {}
 
 
@@ -258,7 +259,7 @@ def training_lineage(policies_dir: Path, name: str) -> list[tuple[str, dict, dic
             return chain
         seen.add(folder.resolve())
         cfg = json.loads((folder / CONFIG_FILE).read_text())["config"]
-        chain.append((label, cfg, _training_meta(folder.parent, folder.name)))
+        chain.append((label, cfg, _training_meta(folder)))
         parent = cfg.get("demo_policy") if cfg.get("init") in ("weights", "policy") else None
         if not parent:
             return chain
@@ -287,7 +288,7 @@ def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path
         n, k = len(r), int(r["success"].sum())
         ok = r[r["success"]]
         energy = float(ok["energy_q1_q4_J"].mean()) if k else math.nan
-        meta = _training_meta(policies_dir, name)
+        meta = _training_meta(policies_dir / name)
         steps = meta.get("steps")
         chain = training_lineage(policies_dir, name)
         if steps and len(chain) > 1:  # the runs it started from trained too
@@ -313,7 +314,7 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         if not cfg_path.exists():
             continue
         cfg = json.loads(cfg_path.read_text())["config"]
-        meta = _training_meta(policies_dir, name)
+        meta = _training_meta(policies_dir / name)
         lesson = cfg.get("start_lesson", 0)
         n_lessons = meta.get("n_lessons")
         where = ("on the full task" if n_lessons is not None and lesson >= n_lessons - 1
@@ -739,17 +740,17 @@ def learning_runs(policies_dir: Path, names: list[str]) -> list[Path]:
     for name in names:
         siblings = sorted(p for p in policies_dir.iterdir() if p.name.startswith(f"{name}-seed"))
         for run in [policies_dir / name, *siblings]:
-            if (run / "train_log.csv").exists() and run not in found:
+            if (run / LOG_FILE).exists() and run not in found:
                 found.append(run)
     return found
 
 
 def _run_info(run: Path) -> dict:
     """A run's log, settings, and whether it went through the curriculum."""
-    log = pd.read_csv(run / "train_log.csv")
-    cfg_path, meta_path = run / CONFIG_FILE, run / META_FILE
+    log = pd.read_csv(run / LOG_FILE)
+    cfg_path = run / CONFIG_FILE
     cfg = json.loads(cfg_path.read_text()).get("config", {}) if cfg_path.exists() else {}
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    meta = _training_meta(run)
     lessons = sorted(log["lesson"].dropna().unique()) if "lesson" in log and len(log) else []
     n_lessons = meta.get("n_lessons")
     if n_lessons is None and (run / "checkpoint.json").exists():  # a run still training has no metadata yet
@@ -778,7 +779,7 @@ def curriculum_rows(runs: list[Path]) -> tuple[list[str], list[list[str]]]:
     deterministic) first success and first 50% and 90%, and its best evaluation (as training picks
     `best/`: success, then the shorter cycle or, for an energy run, the lower energy); "-" for what
     the run has not reached."""
-    infos = [(Path(r), _run_info(Path(r))) for r in runs if (Path(r) / "train_log.csv").exists()]
+    infos = [(Path(r), _run_info(Path(r))) for r in runs if (Path(r) / LOG_FILE).exists()]
     infos = [(run, i) for run, i in infos if i["curriculum"] and len(i["log"])]
     if not infos:
         return [], []
@@ -814,7 +815,7 @@ def fig_learning_panels(runs: list[Path], path: Path) -> list[dict]:
     success rate against agent steps, with the lesson on a second axis for a run that went through
     the curriculum; a run without one shows success only and says so. Returns the runs drawn."""
     plt = _plt()
-    infos = [_run_info(Path(r)) for r in runs if (Path(r) / "train_log.csv").exists()]
+    infos = [_run_info(Path(r)) for r in runs if (Path(r) / LOG_FILE).exists()]
     infos = [i for i in infos if len(i["log"])]
     if not infos:
         return []
