@@ -25,6 +25,12 @@ the open claws' reach (farther than `MISS_FREE_M`): charged from the first lesso
 from-scratch run to keep the grapple open and never find a grasp (0 successes in 0.52M steps,
 `checkpoints/ablation/M-all-seed1`), since a random policy's grapple drifts away from the log
 (median distance 1.4 m) while its claws close.
+
+`SuccessTimeScale` is not potential-based either: it multiplies the success reward by
+`exp(-t / time_scale_s)`, t the cycle time, so a faster grasp earns more at every discount.
+The discount alone (0.995 per 40 ms decision: `exp(-t / 8 s)`) pays a 4.5 s cycle 1.24 times
+what it pays a 6.25 s one; a time scale of 3 s multiplies that by another 1.79, without shortening the
+horizon over which the value function assigns credit (a lower `gamma` does both).
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from cranebench.model import LOG_RADIUS_M
 from cranebench.observation import TERMINATIONS
 from cranebench.physics import BOTH_CLAWS
 
-__all__ = ["FAILURES", "FailurePenalty", "GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M"]
+__all__ = ["FAILURES", "FailurePenalty", "GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M", "SuccessTimeScale"]
 
 # Distances from the grasp centre to the log's centre: within MISS_FREE_M a closed grapple costs
 # nothing (the scripted controller's claws touch the log at d = 0.20-0.22 m; the lesson-0 log starts
@@ -143,4 +149,22 @@ class FailurePenalty(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         if terminated and info.get("termination") in FAILURES:
             reward -= self.penalty
+        return obs, reward, terminated, truncated, info
+
+
+class SuccessTimeScale(gym.Wrapper):
+    """Multiplies the reward of the step that ends an episode in a success by
+    `exp(-info["cycle_time_s"] / time_scale_s)`; every other step's reward is the wrapped env's.
+    The env pays the success (100, or its energy-scaled value) on that step alone."""
+
+    def __init__(self, env: gym.Env, time_scale_s: float):
+        super().__init__(env)
+        if not (math.isfinite(time_scale_s) and time_scale_s > 0):
+            raise ValueError(f"success time scale must be a positive number of seconds, got {time_scale_s}")
+        self.time_scale_s = float(time_scale_s)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated and info.get("success"):
+            reward *= math.exp(-info["cycle_time_s"] / self.time_scale_s)
         return obs, reward, terminated, truncated, info

@@ -103,6 +103,9 @@ class TrainConfig:
     # limit, instability), on top of the env's forfeit (`cranebench.rewards.FailurePenalty`; not in
     # the paper; the success reward is 100). Training envs only; 0: off.
     failure_penalty: float = 0.0
+    # Success reward times exp(-cycle time / this), for faster grasps at an unchanged discount
+    # (`cranebench.rewards.SuccessTimeScale`; not in the paper). Training envs only; 0: off.
+    success_time_scale_s: float = 0.0
     # VecNormalize's bound on a normalized reward (SB3's default 10 cut a normalized success to 10).
     clip_reward: float = 100.0
     advance_success: float = 0.3  # curriculum: success over the window that advances a lesson
@@ -206,6 +209,8 @@ class TrainConfig:
             (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
             (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
             (self.failure_penalty >= 0, f"failure_penalty must not be negative, got {self.failure_penalty}"),
+            (math.isfinite(self.success_time_scale_s) and self.success_time_scale_s >= 0,
+             f"success_time_scale_s must be 0 (off) or a positive number of seconds, got {self.success_time_scale_s}"),
             (self.enclose_shaping >= 0, f"enclose_shaping must not be negative, got {self.enclose_shaping}"),
             (self.start_jitter >= 0, f"start_jitter must not be negative, got {self.start_jitter}"),
             (self.claw_plane_from >= 0, f"claw_plane_from must not be negative, got {self.claw_plane_from}"),
@@ -281,6 +286,7 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
     (grasp potential, time limit) follow `config`."""
     grasp_shaping, miss_shaping, time_limit_s = config.grasp_shaping, config.miss_shaping, config.train_time_limit_s
     failure_penalty, enclose_shaping = config.failure_penalty, config.enclose_shaping
+    time_scale_s = config.success_time_scale_s
 
     def thunk():
         if randomized:
@@ -300,6 +306,10 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
             from cranebench.rewards import FailurePenalty
 
             env = FailurePenalty(env, failure_penalty)
+        if time_scale_s:
+            from cranebench.rewards import SuccessTimeScale
+
+            env = SuccessTimeScale(env, time_scale_s)
         if time_limit_s:
             from gymnasium.wrappers import TimeLimit
 

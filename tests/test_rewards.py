@@ -1,5 +1,6 @@
 """Training-only reward terms: the grasp potential marks contact and lift and cannot be farmed."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -103,6 +104,45 @@ def test_failure_penalty_charges_the_failing_step_only():
     assert info["termination"] == "success"
     with pytest.raises(ValueError, match="failure penalty must not be negative"):
         FailurePenalty(CraneGraspEnv(), -1.0)
+
+
+def test_success_time_scale_discounts_the_success_by_its_cycle_time():
+    """A scripted episode: every step earns the bare env's reward except the success, which earns
+    100 * exp(-cycle time / scale); a config with the scale puts the wrapper on the training env."""
+    from cranebench.rewards import SuccessTimeScale
+
+    env, bare = SuccessTimeScale(CraneGraspEnv(), 3.0), CraneGraspEnv()
+    controller = ScriptedController(bare.model)
+    obs, _ = env.reset(seed=0)
+    bare.reset(seed=0)
+    controller.reset()
+    while True:
+        action = controller.predict(obs)
+        obs, r, term, trunc, info = env.step(action)
+        r_bare = bare.step(action)[1]
+        if term or trunc:
+            break
+        assert r == r_bare
+    assert info["termination"] == "success" and r_bare == 100.0
+    assert 5.0 < info["cycle_time_s"] < 15.0
+    assert r == pytest.approx(100.0 * np.exp(-info["cycle_time_s"] / 3.0), rel=1e-12)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="success time scale must be a positive number of seconds"):
+            SuccessTimeScale(CraneGraspEnv(), bad)
+
+    from cranebench.training import TrainConfig, _make_env
+
+    def scales(config):
+        env = _make_env(config, config.training_env_kwargs(), (), 41, 0)()
+        found = []
+        while isinstance(env, gym.Wrapper):
+            found += [env.time_scale_s] if isinstance(env, SuccessTimeScale) else []
+            env = env.env
+        return found
+
+    assert scales(TrainConfig(success_time_scale_s=2.0)) == [2.0] and scales(TrainConfig()) == []
+    with pytest.raises(ValueError, match="success_time_scale_s must be 0"):
+        TrainConfig(success_time_scale_s=-1.0).validate()
 
 
 def test_enclose_potential_tells_a_deep_grip_from_a_tip_grip():
