@@ -352,6 +352,8 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
             start += f", training episodes cut at {cfg['train_time_limit_s']:g} s"
         reward = (f"success reward / (1 + E / {cfg.get('energy_scale_J', 1e4) / 1e3:g} kJ)^{cfg.get('energy_exponent', 1.0):g}"
                   if cfg.get("energy") else "no energy term")
+        if cfg.get("success_time_scale_s"):
+            reward += f", success reward x exp(-t / {cfg['success_time_scale_s']:g} s)"
         if cfg.get("shaping_weight", 0.02) == 0:
             reward += ", no shaping"
         minutes = f"{meta['wall_time_s'] / 60:.0f} min" if "wall_time_s" in meta else ""

@@ -226,6 +226,9 @@ def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_pat
     (tmp_path / "A" / "config.json").write_text(json.dumps(cfg))
     assert ("gamma 0.99, randomized per episode: position-noise:radius_m=0:0.16, slope.grade=0:0.2; no energy term"
             in training_origins(tmp_path, ["A"])[0])
+    cfg["config"].update(success_time_scale_s=3.0, shaping_weight=0.0)
+    (tmp_path / "A" / "config.json").write_text(json.dumps(cfg))
+    assert "; no energy term, success reward x exp(-t / 3 s), no shaping; seed 3" in training_origins(tmp_path, ["A"])[0]
     cfg["config"].update(init="policy", demo_policy="T-seed2")
     (tmp_path / "A" / "config.json").write_text(json.dumps(cfg))
     assert training_origins(tmp_path, ["A"])[0].startswith(
