@@ -298,6 +298,10 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
             from cranebench.env import CraneGraspEnv
 
             env = CraneGraspEnv(lesson=lesson, **kwargs)
+        if time_scale_s:  # first: it scales the env's own success reward, not a shaping term added to it
+            from cranebench.rewards import SuccessTimeScale
+
+            env = SuccessTimeScale(env, time_scale_s)
         if grasp_shaping or miss_shaping or enclose_shaping:
             from cranebench.rewards import GraspPotential
 
@@ -306,10 +310,6 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
             from cranebench.rewards import FailurePenalty
 
             env = FailurePenalty(env, failure_penalty)
-        if time_scale_s:
-            from cranebench.rewards import SuccessTimeScale
-
-            env = SuccessTimeScale(env, time_scale_s)
         if time_limit_s:
             from gymnasium.wrappers import TimeLimit
 

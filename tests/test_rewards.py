@@ -141,6 +141,13 @@ def test_success_time_scale_discounts_the_success_by_its_cycle_time():
         return found
 
     assert scales(TrainConfig(success_time_scale_s=2.0)) == [2.0] and scales(TrainConfig()) == []
+    # It wraps the bare env, under the grasp potential: it scales the success, never the shaping,
+    # so the potential still telescopes (the success step pays exp(-t / S) * 100 - Phi(s)).
+    config = TrainConfig(success_time_scale_s=2.0, grasp_shaping=20.0)
+    env = _make_env(config, config.training_env_kwargs(), (), 41, 0)()
+    while not isinstance(env, SuccessTimeScale):
+        env = env.env
+    assert isinstance(env.env, CraneGraspEnv)
     with pytest.raises(ValueError, match="success_time_scale_s must be 0"):
         TrainConfig(success_time_scale_s=-1.0).validate()
 
