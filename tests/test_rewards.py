@@ -27,6 +27,24 @@ def _scripted_episode(gamma: float, seed: int = 0):
             return phi0, np.array(phis), np.array(shaping), info
 
 
+def _scripted_beside_bare(env, seed: int = 0):
+    """The scripted controller's episode on the wrapped `env` and the same actions on a bare env:
+    (wrapped rewards, bare rewards, the wrapped env's last info)."""
+    bare = CraneGraspEnv()
+    controller = ScriptedController(bare.model)
+    obs, _ = env.reset(seed=seed)
+    bare.reset(seed=seed)
+    controller.reset()
+    rewards, bare_rewards = [], []
+    while True:
+        action = controller.predict(obs)
+        obs, r, term, trunc, info = env.step(action)
+        rewards.append(r)
+        bare_rewards.append(bare.step(action)[1])
+        if term or trunc:
+            return rewards, bare_rewards, info
+
+
 def test_potential_is_zero_before_contact_and_full_once_the_log_is_lifted():
     phi0, phis, _, info = _scripted_episode(gamma=0.995)
     assert info["success"]
@@ -90,17 +108,8 @@ def test_failure_penalty_charges_the_failing_step_only():
         assert r == r_bare
     assert info["termination"] == "bunk_collision" and r_bare == 0.0 and r == -100.0
 
-    env, bare = FailurePenalty(CraneGraspEnv(), 100.0), CraneGraspEnv()
-    controller = ScriptedController(bare.model)
-    obs, _ = env.reset(seed=0)
-    bare.reset(seed=0)
-    controller.reset()
-    while True:
-        action = controller.predict(obs)
-        obs, r, term, trunc, info = env.step(action)
-        assert r == bare.step(action)[1]
-        if term or trunc:
-            break
+    rewards, bare_rewards, info = _scripted_beside_bare(FailurePenalty(CraneGraspEnv(), 100.0))
+    assert rewards == bare_rewards
     assert info["termination"] == "success"
     with pytest.raises(ValueError, match="failure penalty must not be negative"):
         FailurePenalty(CraneGraspEnv(), -1.0)
@@ -111,43 +120,34 @@ def test_success_time_scale_discounts_the_success_by_its_cycle_time():
     100 * exp(-cycle time / scale); a config with the scale puts the wrapper on the training env."""
     from cranebench.rewards import SuccessTimeScale
 
-    env, bare = SuccessTimeScale(CraneGraspEnv(), 3.0), CraneGraspEnv()
-    controller = ScriptedController(bare.model)
-    obs, _ = env.reset(seed=0)
-    bare.reset(seed=0)
-    controller.reset()
-    while True:
-        action = controller.predict(obs)
-        obs, r, term, trunc, info = env.step(action)
-        r_bare = bare.step(action)[1]
-        if term or trunc:
-            break
-        assert r == r_bare
-    assert info["termination"] == "success" and r_bare == 100.0
+    rewards, bare_rewards, info = _scripted_beside_bare(SuccessTimeScale(CraneGraspEnv(), 3.0))
+    assert rewards[:-1] == bare_rewards[:-1]
+    assert info["termination"] == "success" and bare_rewards[-1] == 100.0
     assert 5.0 < info["cycle_time_s"] < 15.0
-    assert r == pytest.approx(100.0 * np.exp(-info["cycle_time_s"] / 3.0), rel=1e-12)
+    assert rewards[-1] == pytest.approx(100.0 * np.exp(-info["cycle_time_s"] / 3.0), rel=1e-12)
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="success time scale must be a positive number of seconds"):
             SuccessTimeScale(CraneGraspEnv(), bad)
 
     from cranebench.training import TrainConfig, _make_env
 
-    def scales(config):
+    def layers(config):
+        """The training env's wrappers, outermost first, down to the bare env."""
         env = _make_env(config, config.training_env_kwargs(), (), 41, 0)()
-        found = []
+        chain = [env]
         while isinstance(env, gym.Wrapper):
-            found += [env.time_scale_s] if isinstance(env, SuccessTimeScale) else []
             env = env.env
-        return found
+            chain.append(env)
+        return chain
+
+    def scales(config):
+        return [w.time_scale_s for w in layers(config) if isinstance(w, SuccessTimeScale)]
 
     assert scales(TrainConfig(success_time_scale_s=2.0)) == [2.0] and scales(TrainConfig()) == []
     # It wraps the bare env, under the grasp potential: it scales the success, never the shaping,
     # so the potential still telescopes (the success step pays exp(-t / S) * 100 - Phi(s)).
-    config = TrainConfig(success_time_scale_s=2.0, grasp_shaping=20.0)
-    env = _make_env(config, config.training_env_kwargs(), (), 41, 0)()
-    while not isinstance(env, SuccessTimeScale):
-        env = env.env
-    assert isinstance(env.env, CraneGraspEnv)
+    chain = layers(TrainConfig(success_time_scale_s=2.0, grasp_shaping=20.0))
+    assert isinstance(chain[-2], SuccessTimeScale) and isinstance(chain[-1], CraneGraspEnv)
     with pytest.raises(ValueError, match="success_time_scale_s must be 0"):
         TrainConfig(success_time_scale_s=-1.0).validate()
 
