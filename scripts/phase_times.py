@@ -2,8 +2,8 @@
 
     python scripts/phase_times.py ARN2-seed1 T-seed1 scripted --episodes 50
 
-Runs each controller deterministically on the nominal full task (seeds 0..N-1, the same for every
-controller) and prints, over its successful episodes, the median time (s) at which
+Runs each controller deterministically on the nominal full task, acting and seeded as `cranebench
+eval` acts and seeds its episodes (the same episodes for every controller), and prints, over its successful episodes, the median time (s) at which
 
 - `q2 down`: the main boom (q2) first stands 0.02 rad below where it started;
 - `open`: the claws first reach 95% of the widest opening of the episode;
@@ -20,24 +20,16 @@ from __future__ import annotations
 
 import argparse
 
-import gymnasium as gym
 import numpy as np
 
-import cranebench  # noqa: F401  (registers the env)
-from cranebench.controllers import ScriptedController
-from cranebench.episodes import ControllerActor, SlotActor
+from cranebench.env import CraneGraspEnv
+from cranebench.episodes import SlotActor
 from cranebench.observation import ACTION_REPEAT, FRAME_SIZE, OBS_ACT_POS, OBS_LOG_POS, OBS_TIP_TO_GOAL
 from cranebench.physics import TIME_STEP_S
-from cranebench.policies import BatchActor, resolve
+from cranebench.policies import BatchActor, PolicyError, resolve
 from cranebench.seeding import episode_seed
 
 EVENTS = ("q2 down", "open", "close", "arrive", "lift", "success")
-
-
-def actor_for(name: str):
-    if name == "scripted":
-        return ControllerActor(ScriptedController())
-    return SlotActor(BatchActor(resolve(name)))
 
 
 def first(mask: np.ndarray, dt: float) -> float:
@@ -59,17 +51,22 @@ def phase_times(frames: np.ndarray, dt: float, cycle_s: float) -> list[float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("controllers", nargs="+", help="policy names or folders, or scripted")
+    parser.add_argument("controllers", nargs="+", help="what cranebench eval takes: a policy name or folder, scripted, random")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0, help="base seed of the episodes (as cranebench eval's)")
     args = parser.parse_args()
-    env = gym.make("cranebench/CraneGrasp-v1").unwrapped
+    if args.episodes < 1:
+        parser.error(f"--episodes must be a positive integer, got {args.episodes}")
+    try:
+        refs = [resolve(name) for name in args.controllers]  # every name checked before any episode runs
+    except PolicyError as exc:
+        parser.error(str(exc))
     dt = TIME_STEP_S * ACTION_REPEAT
     print(f"median time of each event over the successful episodes of {args.episodes} (s)\n")
     print("| controller | successes | " + " | ".join(EVENTS) + " |")
     print("|---|---|" + "---|" * len(EVENTS))
-    for name in args.controllers:
-        actor = actor_for(name)
+    for name, ref in zip(args.controllers, refs):
+        env, actor = CraneGraspEnv(n_stack=ref.n_stack), SlotActor(BatchActor(ref))  # as cranebench eval builds them
         rows = []
         for i in range(args.episodes):
             seed = episode_seed(args.seed, i)
