@@ -344,6 +344,8 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
             start += f", miss potential {cfg['miss_shaping']:g}"
         if cfg.get("failure_penalty"):
             start += f", failures charged {cfg['failure_penalty']:g}"
+        if cfg.get("drop_penalty"):
+            start += f", dropped logs charged {cfg['drop_penalty']:g}"
         if cfg.get("start_jitter", 1.0) != 1.0:
             start += f", start jitter x{cfg['start_jitter']:g}"
         if cfg.get("claw_plane_from", 4) != 4:

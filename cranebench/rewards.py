@@ -26,6 +26,12 @@ from-scratch run to keep the grapple open and never find a grasp (0 successes in
 `checkpoints/ablation/M-all-seed1`), since a random policy's grapple drifts away from the log
 (median distance 1.4 m) while its claws close.
 
+`DropPenalty` is not potential-based either: it charges the step on which a log that was lifted
+off its support (by `DROP_ARM_M`) is back on it without a success: a dropped log. A policy trained
+for short cycles closes early, lifts the log by the claw tips, and the grip slips; the success
+reward of its retry, scaled down for its time, costs the slip nothing beyond the delay
+(`reports/training-ablation/`, session 14), so the fast first try is a free bet.
+
 `SuccessTimeScale` is not potential-based either: it multiplies the success reward by
 `exp(-t / time_scale_s)`, t the cycle time, so a faster grasp earns more at every discount.
 The discount alone (0.995 per 40 ms decision: `exp(-t / 8 s)`) pays a 4.5 s cycle 1.24 times
@@ -44,7 +50,7 @@ from cranebench.model import LOG_RADIUS_M
 from cranebench.observation import TERMINATIONS
 from cranebench.physics import BOTH_CLAWS
 
-__all__ = ["FAILURES", "FailurePenalty", "GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M", "SuccessTimeScale"]
+__all__ = ["DROP_ARM_M", "DROP_REST_M", "DropPenalty", "FAILURES", "FailurePenalty", "GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M", "SuccessTimeScale"]
 
 # Distances from the grasp centre to the log's centre: within MISS_FREE_M a closed grapple costs
 # nothing (the scripted controller's claws touch the log at d = 0.20-0.22 m; the lesson-0 log starts
@@ -52,6 +58,11 @@ __all__ = ["FAILURES", "FailurePenalty", "GraspPotential", "MISS_FREE_M", "MISS_
 # MISS_LENGTH_M farther it costs 63% of `miss_weight`.
 MISS_FREE_M = 0.3
 MISS_LENGTH_M = 0.3
+# A log counts as lifted once its centre is DROP_ARM_M above its resting height on the support
+# (the success asks for LIFT_MARGIN_M, 0.10 m, held), and as dropped once it is back within
+# DROP_REST_M of it.
+DROP_ARM_M = 0.02
+DROP_REST_M = 0.005
 
 
 class GraspPotential(gym.Wrapper):
@@ -167,4 +178,41 @@ class SuccessTimeScale(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         if terminated and info.get("success"):
             reward *= math.exp(-info["cycle_time_s"] / self.time_scale_s)
+        return obs, reward, terminated, truncated, info
+
+
+class DropPenalty(gym.Wrapper):
+    """Subtracts `penalty` from the reward of each step on which a log that had been lifted by
+    `DROP_ARM_M` is back within `DROP_REST_M` of its resting height (the lift measured as
+    `GraspPotential`'s), and sets `info["log_dropped"]` on it; every other step's reward is the
+    wrapped env's. Each lift is charged once: the next drop needs a new lift. A success ends the
+    episode while the log is held, so a clean grasp is never charged."""
+
+    def __init__(self, env: gym.Env, penalty: float):
+        super().__init__(env)
+        if not (math.isfinite(penalty) and penalty >= 0):
+            raise ValueError(f"drop penalty must be a number not below 0, got {penalty}")
+        self.penalty = float(penalty)
+        self._lifted = False
+
+    def lift(self) -> float:
+        """The log centre's height above its resting height on the current support (m)."""
+        crane = self.env.unwrapped
+        physics = crane.physics
+        return float(physics.data.xpos[physics.log_body][2]) - (crane._support_z + LOG_RADIUS_M)
+
+    def reset(self, **kwargs):
+        out = self.env.reset(**kwargs)
+        self._lifted = False
+        return out
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        lift = self.lift()
+        if lift >= DROP_ARM_M:
+            self._lifted = True
+        elif self._lifted and lift <= DROP_REST_M and not info.get("success"):
+            self._lifted = False
+            reward -= self.penalty
+            info["log_dropped"] = True
         return obs, reward, terminated, truncated, info

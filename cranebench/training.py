@@ -103,6 +103,9 @@ class TrainConfig:
     # limit, instability), on top of the env's forfeit (`cranebench.rewards.FailurePenalty`; not in
     # the paper; the success reward is 100). Training envs only; 0: off.
     failure_penalty: float = 0.0
+    # Reward of the step on which a lifted log is back on its support without a success: a dropped
+    # grip (`cranebench.rewards.DropPenalty`; not in the paper). Training envs only; 0: off.
+    drop_penalty: float = 0.0
     # Success reward times exp(-cycle time / this), for faster grasps at an unchanged discount
     # (`cranebench.rewards.SuccessTimeScale`; not in the paper). Training envs only; 0: off.
     success_time_scale_s: float = 0.0
@@ -209,6 +212,8 @@ class TrainConfig:
             (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
             (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
             (self.failure_penalty >= 0, f"failure_penalty must not be negative, got {self.failure_penalty}"),
+            (math.isfinite(self.drop_penalty) and self.drop_penalty >= 0,
+             f"drop_penalty must be 0 (off) or a positive reward, got {self.drop_penalty}"),
             (math.isfinite(self.success_time_scale_s) and self.success_time_scale_s >= 0,
              f"success_time_scale_s must be 0 (off) or a positive number of seconds, got {self.success_time_scale_s}"),
             (self.enclose_shaping >= 0, f"enclose_shaping must not be negative, got {self.enclose_shaping}"),
@@ -286,7 +291,7 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
     (grasp potential, time limit) follow `config`."""
     grasp_shaping, miss_shaping, time_limit_s = config.grasp_shaping, config.miss_shaping, config.train_time_limit_s
     failure_penalty, enclose_shaping = config.failure_penalty, config.enclose_shaping
-    time_scale_s = config.success_time_scale_s
+    time_scale_s, drop_penalty = config.success_time_scale_s, config.drop_penalty
 
     def thunk():
         if randomized:
@@ -310,6 +315,10 @@ def _make_env(config: TrainConfig, kwargs: dict, randomized: tuple, lesson: int,
             from cranebench.rewards import FailurePenalty
 
             env = FailurePenalty(env, failure_penalty)
+        if drop_penalty:
+            from cranebench.rewards import DropPenalty
+
+            env = DropPenalty(env, drop_penalty)
         if time_limit_s:
             from gymnasium.wrappers import TimeLimit
 

@@ -152,6 +152,54 @@ def test_success_time_scale_discounts_the_success_by_its_cycle_time():
         TrainConfig(success_time_scale_s=-1.0).validate()
 
 
+def test_drop_penalty_charges_a_log_lifted_and_let_fall_once():
+    """The scripted grasp up to the first 5 mm of lift earns the bare env's rewards; lowering the
+    booms with the claws opening then lifts the log past DROP_ARM_M and sets it back on the ground:
+    that step, and only it, costs the penalty. A clean scripted grasp is never charged."""
+    from cranebench.rewards import DROP_ARM_M, DROP_REST_M, DropPenalty
+
+    env, bare = DropPenalty(CraneGraspEnv(), 10.0), CraneGraspEnv()
+    controller = ScriptedController(bare.model)
+    obs, _ = env.reset(seed=0)
+    bare.reset(seed=0)
+    controller.reset()
+    while env.lift() < 0.005:
+        action = controller.predict(obs)
+        obs, r, term, _, info = env.step(action)
+        assert r == bare.step(action)[1] and not term
+    let_go = np.array([0, -1.0, 0, 0, 0, 1.0])  # lower the main boom, open the claws
+    lifts, charges = [], []
+    for _ in range(100):
+        obs, r, term, trunc, info = env.step(let_go)
+        lifts.append(env.lift())
+        r_bare = bare.step(let_go)[1]
+        if r != r_bare:
+            charges.append((r - r_bare, info.get("log_dropped")))
+    assert max(lifts) >= DROP_ARM_M and lifts[-1] <= DROP_REST_M  # lifted, then back on the ground
+    assert len(charges) == 1 and charges[0][0] == pytest.approx(-10.0, abs=1e-12) and charges[0][1] is True
+    assert info["termination"] != "success"
+
+    rewards, bare_rewards, info = _scripted_beside_bare(DropPenalty(CraneGraspEnv(), 10.0))
+    assert rewards == bare_rewards and info["termination"] == "success"
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="drop penalty must be a number not below 0"):
+            DropPenalty(CraneGraspEnv(), bad)
+
+    from cranebench.training import TrainConfig, _make_env
+
+    def penalties(config):
+        env, found = _make_env(config, config.training_env_kwargs(), (), 41, 0)(), []
+        while isinstance(env, gym.Wrapper):
+            if isinstance(env, DropPenalty):
+                found.append(env.penalty)
+            env = env.env
+        return found
+
+    assert penalties(TrainConfig(drop_penalty=10.0)) == [10.0] and penalties(TrainConfig()) == []
+    with pytest.raises(ValueError, match="drop_penalty must be 0"):
+        TrainConfig(drop_penalty=-1.0).validate()
+
+
 def test_enclose_potential_tells_a_deep_grip_from_a_tip_grip():
     """At the scripted controller's success the log lies inside the claws' closed envelope and earns
     the enclose potential; the same grip with the log moved 10 cm down the grapple's axis, into the
