@@ -50,7 +50,8 @@ from cranebench.model import LOG_RADIUS_M
 from cranebench.observation import TERMINATIONS
 from cranebench.physics import BOTH_CLAWS
 
-__all__ = ["DROP_ARM_M", "DROP_REST_M", "DropPenalty", "FAILURES", "FailurePenalty", "GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M", "SuccessTimeScale"]
+__all__ = ["DROP_ARM_M", "DROP_REST_M", "DropPenalty", "FAILURES", "FailurePenalty", "GraspPotential", "MISS_FREE_M", "MISS_LENGTH_M", "SuccessTimeScale",
+           "log_lift"]
 
 # Distances from the grasp centre to the log's centre: within MISS_FREE_M a closed grapple costs
 # nothing (the scripted controller's claws touch the log at d = 0.20-0.22 m; the lesson-0 log starts
@@ -63,6 +64,13 @@ MISS_LENGTH_M = 0.3
 # DROP_REST_M of it.
 DROP_ARM_M = 0.02
 DROP_REST_M = 0.005
+
+
+def log_lift(crane) -> float:
+    """The log centre's height (m) above its resting height on the current support (ground or
+    lesson plane) of the bare env `crane`; negative where it presses into it."""
+    physics = crane.physics
+    return float(physics.data.xpos[physics.log_body][2]) - (crane._support_z + LOG_RADIUS_M)
 
 
 class GraspPotential(gym.Wrapper):
@@ -117,7 +125,7 @@ class GraspPotential(gym.Wrapper):
                 phi -= self.miss_weight * min(closure, 1.0) * (1.0 - math.exp(-far * far))
         if physics.contact_flags() & BOTH_CLAWS != BOTH_CLAWS:
             return phi
-        lift = float(physics.data.xpos[physics.log_body][2]) - (crane._support_z + LOG_RADIUS_M)
+        lift = log_lift(crane)
         phi += self.weight * (1.0 + min(max(lift, 0.0) / LIFT_MARGIN_M, 1.0)) / 2.0
         if self.enclose_weight and self.enclosed():
             phi += self.enclose_weight
@@ -184,7 +192,7 @@ class SuccessTimeScale(gym.Wrapper):
 class DropPenalty(gym.Wrapper):
     """Subtracts `penalty` from the reward of each step on which a log that had been lifted by
     `DROP_ARM_M` is back within `DROP_REST_M` of its resting height (the lift measured as
-    `GraspPotential`'s), and sets `info["log_dropped"]` on it; every other step's reward is the
+    `log_lift`, once per decision), and sets `info["log_dropped"]` on it; every other step's reward is the
     wrapped env's. Each lift is charged once: the next drop needs a new lift. A success ends the
     episode while the log is held, so a clean grasp is never charged."""
 
@@ -196,10 +204,8 @@ class DropPenalty(gym.Wrapper):
         self._lifted = False
 
     def lift(self) -> float:
-        """The log centre's height above its resting height on the current support (m)."""
-        crane = self.env.unwrapped
-        physics = crane.physics
-        return float(physics.data.xpos[physics.log_body][2]) - (crane._support_z + LOG_RADIUS_M)
+        """`log_lift` of the wrapped env (m)."""
+        return log_lift(self.env.unwrapped)
 
     def reset(self, **kwargs):
         out = self.env.reset(**kwargs)
