@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cranebench.artifacts import PACKAGE_POLICIES_DIR, POLICIES_DIR
+from cranebench.artifacts import BEST_DIR, PACKAGE_POLICIES_DIR, POLICIES_DIR
 
 BUILTIN = ("scripted", "random")
 CONTROLLER_SPEC = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*$")  # package.module:Name
@@ -84,6 +84,10 @@ def resolve(policy: str) -> PolicyRef:
             raise PolicyError(f"unknown policy {policy!r}; valid: {valid}, or a path to a saved SB3 policy")
     if path.is_dir():
         model, norm, name = path / "model.zip", path / "vecnormalize.pkl", path.name
+        if name == BEST_DIR and (path.parent / "config.json").exists():
+            # A run's best checkpoint: named after its run (its records then never meet another
+            # run's best/ in one store), its config the run's.
+            name = f"{path.parent.name}-{BEST_DIR}"
         if not model.exists():
             raise PolicyError(f"{path} holds no model.zip; a policy folder has model.zip and vecnormalize.pkl")
     else:
@@ -96,6 +100,8 @@ def resolve(policy: str) -> PolicyRef:
                           "observation statistics it was trained with (model.zip and vecnormalize.pkl)")
     n_stack = 8
     config = model.parent / "config.json"
+    if not config.exists() and model.parent.name == BEST_DIR:
+        config = model.parent.parent / "config.json"
     if config.exists():
         n_stack = int(json.loads(config.read_text())["config"].get("n_stack", 8))
     return PolicyRef(name, "sb3", model, norm, _hash([model, norm]), n_stack)

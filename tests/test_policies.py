@@ -62,6 +62,29 @@ def test_an_unknown_policy_is_one_line_naming_the_valid_ones(tmp_path, monkeypat
     assert resolve("Zed").model_path == tmp_path / "mine" / "Zed" / "model.zip"  # a name found is no error
 
 
+def test_a_runs_best_checkpoint_is_named_after_its_run_and_takes_its_config(tmp_path):
+    """Two runs' best/ folders resolve to two names (so one results store keeps both), each with
+    the n_stack of its run's config.json; a folder merely called best, outside a run, keeps its name."""
+    import json
+    import zipfile
+
+    def folder(path, n_stack=None):
+        path.mkdir(parents=True)
+        zipfile.ZipFile(path / "model.zip", "w").close()
+        (path / "vecnormalize.pkl").write_bytes(b"stats")
+        if n_stack is not None:
+            (path / "config.json").write_text(json.dumps({"config": {"n_stack": n_stack}}))
+
+    for run, n_stack in (("ARTD-seed1", 4), ("ARTD-seed2", 6)):
+        (tmp_path / run).mkdir()
+        (tmp_path / run / "config.json").write_text(json.dumps({"config": {"n_stack": n_stack}}))
+        folder(tmp_path / run / "best")
+        ref = resolve(str(tmp_path / run / "best"))
+        assert (ref.name, ref.n_stack) == (f"{run}-best", n_stack)
+    folder(tmp_path / "loose" / "best")
+    assert (resolve(str(tmp_path / "loose" / "best")).name, resolve(str(tmp_path / "loose" / "best")).n_stack) == ("best", 8)
+
+
 def test_the_hash_follows_the_weights_and_the_statistics(tmp_path):
     first = resolve(str(_policy_folder(tmp_path / "p"))).sha256
     assert len(first) == 64 and resolve(str(tmp_path / "p")).sha256 == first  # the same files, the same hash
