@@ -58,14 +58,18 @@ def test_streams_of_one_base_seed_are_apart():
     assert stream_rng(1, 2).random() == stream_rng(1, 2).random() != stream_rng(1, 3).random()
 
 
-def test_demo_runs_the_episodes_that_eval_scripted_runs():
-    """`cranebench demo --seed 0` and `cranebench eval scripted --seed 0` seed episode i alike."""
+def test_demo_runs_the_episodes_that_eval_scripted_runs(tmp_path):
+    """`cranebench demo --seed 0` and `cranebench eval scripted --seed 0` seed episode i alike, and
+    so, on one machine, give the same episodes to the last bit."""
     from cranebench.demo import run_demo
+    from cranebench.evaluation import EvalConfig, run_evaluation
 
     golden = [json.loads(line) for line in GOLDEN.read_text().splitlines()][:2]
     assert [g["seed"] for g in golden] == [episode_seed(0, i) for i in range(2)]
+    records = run_evaluation(EvalConfig(policy="scripted", episodes=2, workers=1, results_dir=str(tmp_path)))
+    assert records["seed"].tolist() == [g["seed"] for g in golden]
     result = run_demo(2, 0, Console(file=io.StringIO()))
-    ok = [g for g in golden if g["success"]]
-    assert result["success_rate"] == len(ok) / 2
-    assert result["cycle_time_s"] == pytest.approx(np.mean([g["cycle_time_s"] for g in ok]), rel=1e-9)
-    assert result["energy_J"] == pytest.approx(np.mean([g["energy_q1_q4_J"] for g in ok]), rel=1e-6)
+    ok = records[records["success"]]
+    assert len(ok) == 2 and result["success_rate"] == 1.0
+    assert result["cycle_time_s"] == pytest.approx(ok["cycle_time_s"].mean(), rel=1e-12)
+    assert result["energy_J"] == pytest.approx(ok["energy_q1_q4_J"].mean(), rel=1e-12)

@@ -11,6 +11,15 @@ import pytest
 from cranebench.physics import BOTH_CLAWS, LOG_SUPPORT, PENDING_TIME_STEPS, CranePhysics, over_speed_bound
 
 GOLDEN = Path(__file__).parent / "golden" / "scripted_nominal_v1.jsonl"
+# The records are bit for bit the same on one machine with one set of packages, not across them:
+# contact dynamics amplify the last-bit differences of another CPU or MuJoCo release. Measured on
+# the golden episodes (made on MuJoCo 4.0.1), an AVX2-only AMD EPYC with MuJoCo 4.0.1 and 4.2.0:
+# q1-q4 energy within 6.4e-4 relative, the end pose within 1.7e-3 rad (q1) and 3.2e-4 m (q6), the
+# cycle one 20 ms time step apart. The tolerances are about three times those; a change of the
+# task's physics or logic moves the energy by percents or the outcome. The start (the log's pose)
+# comes from the seed alone and stays exact.
+GOLDEN_TOLERANCE = {"energy_q1_q4_J": {"rel": 2e-3}, "cycle_time_s": {"abs": 0.045},
+                    "end_q1": {"abs": 5e-3}, "end_q6": {"abs": 1e-3}}
 
 
 @pytest.fixture(scope="module")
@@ -123,6 +132,6 @@ def test_golden_records_of_the_scripted_controller(tmp_path):
     for want, (_, got) in zip(golden, frame.iterrows()):
         for key, value in want.items():
             if isinstance(value, float):
-                assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+                assert got[key] == pytest.approx(value, **GOLDEN_TOLERANCE.get(key, {"rel": 1e-9})), key
             else:
                 assert got[key] == value, key
