@@ -13,7 +13,7 @@ from cranebench.physics import BOTH_CLAWS, LOG_SUPPORT, PENDING_TIME_STEPS, Cran
 GOLDEN = Path(__file__).parent / "golden" / "scripted_nominal_v1.jsonl"
 # The records are bit for bit the same on one machine with one set of packages, not across them:
 # contact dynamics amplify the last-bit differences of another CPU or MuJoCo release. Measured on
-# the golden episodes (made on MuJoCo 4.0.1), an AVX2-only AMD EPYC with MuJoCo 4.0.1 and 4.2.0:
+# the golden episodes, an AVX2-only AMD EPYC with MuJoCo 4.0.1 and 4.2.0 against the file:
 # q1-q4 energy within 6.4e-4 relative, the end pose within 1.7e-3 rad (q1) and 3.2e-4 m (q6), the
 # cycle one 20 ms time step apart. The tolerances are about three times those; a change of the
 # task's physics or logic moves the energy by percents or the outcome. The start (the log's pose)
