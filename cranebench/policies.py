@@ -84,10 +84,6 @@ def resolve(policy: str) -> PolicyRef:
             raise PolicyError(f"unknown policy {policy!r}; valid: {valid}, or a path to a saved SB3 policy")
     if path.is_dir():
         model, norm, name = path / "model.zip", path / "vecnormalize.pkl", path.name
-        if name == BEST_DIR and (path.parent / "config.json").exists():
-            # A run's best checkpoint: named after its run (its records then never meet another
-            # run's best/ in one store), its config the run's.
-            name = f"{path.parent.name}-{BEST_DIR}"
         if not model.exists():
             raise PolicyError(f"{path} holds no model.zip; a policy folder has model.zip and vecnormalize.pkl")
     else:
@@ -100,8 +96,14 @@ def resolve(policy: str) -> PolicyRef:
                           "observation statistics it was trained with (model.zip and vecnormalize.pkl)")
     n_stack = 8
     config = model.parent / "config.json"
-    if not config.exists() and model.parent.name == BEST_DIR:
-        config = model.parent.parent / "config.json"
+    run_config = model.parent.parent / "config.json"
+    if model.parent.name == BEST_DIR and run_config.exists():
+        # A run's best checkpoint: named after its run, so two runs' best/ never meet under one
+        # name in a results store, and configured as its run.
+        if path.is_dir():
+            name = f"{model.parent.parent.name}-{BEST_DIR}"
+        if not config.exists():
+            config = run_config
     if config.exists():
         n_stack = int(json.loads(config.read_text())["config"].get("n_stack", 8))
     return PolicyRef(name, "sb3", model, norm, _hash([model, norm]), n_stack)

@@ -194,7 +194,7 @@ class DropPenalty(gym.Wrapper):
     `DROP_ARM_M` is back within `DROP_REST_M` of its resting height (the lift measured as
     `log_lift`, once per decision), and sets `info["log_dropped"]` on it; every other step's reward is the
     wrapped env's. Each lift is charged once: the next drop needs a new lift. A success ends the
-    episode while the log is held, so a clean grasp is never charged."""
+    episode with the log held LIFT_MARGIN_M up, above DROP_ARM_M, so a clean grasp is never charged."""
 
     def __init__(self, env: gym.Env, penalty: float):
         super().__init__(env)
@@ -217,7 +217,7 @@ class DropPenalty(gym.Wrapper):
         lift = self.lift()
         if lift >= DROP_ARM_M:
             self._lifted = True
-        elif self._lifted and lift <= DROP_REST_M and not info.get("success"):
+        elif self._lifted and lift <= DROP_REST_M:
             self._lifted = False
             reward -= self.penalty
             info["log_dropped"] = True
