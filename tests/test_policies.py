@@ -82,7 +82,8 @@ def test_a_runs_best_checkpoint_is_named_after_its_run_and_takes_its_config(tmp_
         ref = resolve(str(tmp_path / run / "best"))
         assert (ref.name, ref.n_stack) == (f"{run}-best", n_stack)
     folder(tmp_path / "loose" / "best")
-    assert (resolve(str(tmp_path / "loose" / "best")).name, resolve(str(tmp_path / "loose" / "best")).n_stack) == ("best", 8)
+    loose = resolve(str(tmp_path / "loose" / "best"))
+    assert (loose.name, loose.n_stack) == ("best", 8)
 
 
 def test_the_hash_follows_the_weights_and_the_statistics(tmp_path):

@@ -27,6 +27,18 @@ def _scripted_episode(gamma: float, seed: int = 0):
             return phi0, np.array(phis), np.array(shaping), info
 
 
+def layers(config):
+    """The wrappers of `config`'s training env (final lesson), outermost first, down to the bare env."""
+    from cranebench.training import _make_env
+
+    env = _make_env(config, config.training_env_kwargs(), (), 41, 0)()
+    chain = [env]
+    while isinstance(env, gym.Wrapper):
+        env = env.env
+        chain.append(env)
+    return chain
+
+
 def _scripted_beside_bare(env, seed: int = 0):
     """The scripted controller's episode on the wrapped `env` and the same actions on a bare env:
     (wrapped rewards, bare rewards, the wrapped env's last info)."""
@@ -129,16 +141,7 @@ def test_success_time_scale_discounts_the_success_by_its_cycle_time():
         with pytest.raises(ValueError, match="success time scale must be a positive number of seconds"):
             SuccessTimeScale(CraneGraspEnv(), bad)
 
-    from cranebench.training import TrainConfig, _make_env
-
-    def layers(config):
-        """The training env's wrappers, outermost first, down to the bare env."""
-        env = _make_env(config, config.training_env_kwargs(), (), 41, 0)()
-        chain = [env]
-        while isinstance(env, gym.Wrapper):
-            env = env.env
-            chain.append(env)
-        return chain
+    from cranebench.training import TrainConfig
 
     def scales(config):
         return [w.time_scale_s for w in layers(config) if isinstance(w, SuccessTimeScale)]
@@ -185,15 +188,10 @@ def test_drop_penalty_charges_a_log_lifted_and_let_fall_once():
         with pytest.raises(ValueError, match="drop penalty must be a number not below 0"):
             DropPenalty(CraneGraspEnv(), bad)
 
-    from cranebench.training import TrainConfig, _make_env
+    from cranebench.training import TrainConfig
 
     def penalties(config):
-        env, found = _make_env(config, config.training_env_kwargs(), (), 41, 0)(), []
-        while isinstance(env, gym.Wrapper):
-            if isinstance(env, DropPenalty):
-                found.append(env.penalty)
-            env = env.env
-        return found
+        return [w.penalty for w in layers(config) if isinstance(w, DropPenalty)]
 
     assert penalties(TrainConfig(drop_penalty=10.0)) == [10.0] and penalties(TrainConfig()) == []
     with pytest.raises(ValueError, match="drop_penalty must be 0"):
