@@ -7,7 +7,7 @@ times the vec env's step and reset inside the training itself (the same trajecto
 what that split allows on 2 cores at best: 2 / (env time + learner time) per agent step, the rate
 of a perfect overlap of env and learner over both cores.
 
-    python benchmarks/train_throughput.py [--steps 81920] [--envs 16] [--vec-env dummy batched shared subproc]
+    python benchmarks/train_throughput.py [--steps 81920] [--envs 16] [--vec-env dummy batched shared inline subproc]
                                           [--update-threads 1 2] [--forward lean sb3] [--rounds 1]
 
 `--forward sb3` runs the rollout on SB3's own `ActorCriticPolicy.forward` instead of
@@ -103,6 +103,11 @@ def ours(config: TrainConfig, forward: str = "lean") -> tuple[float, float, floa
             self.seconds += time.perf_counter() - t
             return out
 
+        def step_async(self, actions):  # the "inline" kind steps its own share here
+            t = time.perf_counter()
+            self.venv.step_async(actions)
+            self.seconds += time.perf_counter() - t
+
         def step_wait(self):
             t = time.perf_counter()
             out = self.venv.step_wait()
@@ -147,7 +152,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=81_920)
     parser.add_argument("--rounds", type=int, default=1, help="rounds of every variant, interleaved, each after its own ceiling")
-    parser.add_argument("--vec-env", nargs="+", default=["dummy", "shared"])
+    parser.add_argument("--vec-env", nargs="+", default=["dummy", "shared", "inline"])
     parser.add_argument("--update-threads", nargs="+", type=int, default=[1, 2],
                         help="torch threads during PPO's update (the rollout keeps 1)")
     parser.add_argument("--forward", nargs="+", choices=["lean", "sb3"], default=["lean"],

@@ -162,11 +162,14 @@ class TrainConfig:
     eval_episodes: int = 20
     checkpoint_every: int = 1_000_000
     # How a run executes (EXECUTION_SETTINGS: how fast, not what is trained; a resume may change
-    # them). The vec env: "shared" (the envs packed into `workers` processes, arrays through shared
-    # memory), "batched" (as shared, arrays pickled), "dummy" (one process) or "subproc" (a process
-    # per env); the worker kinds give the in-process trajectories (tests/test_vec_env.py).
-    vec_env: str = "shared"
-    workers: int = 2  # processes of the batched and shared vec envs
+    # them). The vec env: "inline" (the envs packed into `workers` slices, the training process
+    # stepping the last itself and a worker process each of the others, arrays through shared
+    # memory), "shared" (as inline, every slice in a worker process), "batched" (as shared, arrays
+    # pickled), "dummy" (one process) or "subproc" (a process per env); every kind gives the
+    # in-process trajectories (tests/test_vec_env.py). On 2 cores "inline" trains 1.02-1.40x as
+    # fast as "shared" (`benchmarks/train_throughput.py --vec-env shared inline`, README).
+    vec_env: str = "inline"
+    workers: int = 2  # slices (processes, the training process included for "inline") of the worker vec envs
     # Torch threads during PPO's update (the rollout's forward passes keep 1, beside the workers).
     # 2 make the update 1.5-1.8x faster on this 2-core machine (56-99 against 97-150 us per agent
     # step) and a whole run 1.00-1.37x faster (`benchmarks/train_throughput.py`). The thread count
@@ -192,8 +195,8 @@ class TrainConfig:
             (self.learning_rate > 0, f"learning_rate must be positive, got {self.learning_rate}"),
             (0 < self.advance_success <= 1, f"advance_success must be in (0, 1], got {self.advance_success}"),
             (self.advance_window > 0, f"advance_window must be positive, got {self.advance_window}"),
-            (self.vec_env in ("batched", "shared", "subproc", "dummy"),
-             f"vec_env must be 'batched', 'shared', 'subproc' or 'dummy', got {self.vec_env!r}"),
+            (self.vec_env in ("batched", "shared", "inline", "subproc", "dummy"),
+             f"vec_env must be 'batched', 'shared', 'inline', 'subproc' or 'dummy', got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.update_threads > 0, f"update_threads must be positive, got {self.update_threads}"),
             (self.init in INITS, f"init must be one of {', '.join(INITS)}, got {self.init!r}"),
@@ -337,10 +340,10 @@ def make_vec_env(config: TrainConfig, lesson: int) -> VecEnv:
     randomized = config.randomized()
     thunks = [_make_env(config, config.training_env_kwargs(), randomized, lesson, config.seed * 1000 + i)
               for i in range(config.n_envs)]
-    if config.vec_env == "shared" and config.n_envs > 1:
+    if config.vec_env in ("shared", "inline") and config.n_envs > 1:
         from cranebench.vec_env import SharedMemoryVecEnv
 
-        venv = SharedMemoryVecEnv(thunks, n_workers=config.workers)
+        venv = SharedMemoryVecEnv(thunks, n_workers=config.workers, in_process=config.vec_env == "inline")
     elif config.vec_env == "batched" and config.n_envs > 1:
         from cranebench.vec_env import BatchedSubprocVecEnv
 

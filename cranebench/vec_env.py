@@ -2,7 +2,9 @@
 
 SB3's SubprocVecEnv runs one process per environment; with 8 environments on 2 cores the pipe
 round trips and context switches cost more than they save. Here `n_workers` processes each step
-a slice of the environments in a loop, with one round trip per worker and step.
+a slice of the environments in a loop, with one round trip per worker and step. The shared-memory
+kind can step one slice in the calling process itself (`in_process`), which otherwise only waits
+while the workers step.
 """
 
 from __future__ import annotations
@@ -22,30 +24,30 @@ from stable_baselines3.common.vec_env.base_vec_env import (
 )
 
 
-def _serve(cmd: str, data, envs: list, remote) -> bool:
-    """The commands both worker kinds answer alike; False once `close` has closed the envs."""
+def _serve(cmd: str, data, envs: list, reply: Callable[[Any], None]) -> bool:
+    """The commands every worker kind answers alike, answered through `reply`; False once `close`
+    has closed the envs (it has no answer)."""
     if cmd == "call":
         name, args, kwargs, local = data
         # Through the wrappers (TimeLimit, the grasp potential) to the env that has the method,
         # as SB3's in-process vec env reaches it.
-        remote.send([envs[i].get_wrapper_attr(name)(*args, **kwargs) for i in local])
+        reply([envs[i].get_wrapper_attr(name)(*args, **kwargs) for i in local])
     elif cmd == "get":
         name, local = data
-        remote.send([envs[i].get_wrapper_attr(name) for i in local])
+        reply([envs[i].get_wrapper_attr(name) for i in local])
     elif cmd == "set":
         name, value, local = data
         for i in local:
             envs[i].set_wrapper_attr(name, value)
-        remote.send(None)
+        reply(None)
     elif cmd == "wrapped":
         cls, local = data
-        remote.send([is_wrapped(envs[i], cls) for i in local])
+        reply([is_wrapped(envs[i], cls) for i in local])
     elif cmd == "spaces":
-        remote.send((envs[0].observation_space, envs[0].action_space))
+        reply((envs[0].observation_space, envs[0].action_space))
     elif cmd == "close":
         for env in envs:
             env.close()
-        remote.close()
         return False
     else:
         raise ValueError(f"unknown vec env command {cmd!r}")
@@ -72,7 +74,8 @@ def _worker(remote, parent_remote, fns: CloudpickleWrapper) -> None:
                 remote.send(out)
             elif cmd == "reset":
                 remote.send([env.reset(seed=s, **({"options": o} if o else {})) for env, (s, o) in zip(envs, data)])
-            elif not _serve(cmd, data, envs, remote):  # closed
+            elif not _serve(cmd, data, envs, remote.send):  # closed
+                remote.close()
                 return
     except (KeyboardInterrupt, EOFError):
         pass
@@ -165,6 +168,37 @@ class BatchedSubprocVecEnv(VecEnv):
         self.closed = True
 
 
+def _answer_shared(cmd: str, data, envs: list, part: list[int], arr: dict[str, np.ndarray],
+                   reply: Callable[[Any], None]) -> bool:
+    """Answer one command for the environments `part` of the batch (`envs`, in that order), with
+    observations, actions, rewards and dones in the arrays `arr` of the whole batch; False once
+    `close` has closed the envs."""
+    if cmd == "step":
+        obs, actions, rewards, dones = arr["obs"], arr["actions"], arr["rewards"], arr["dones"]
+        done_infos = []
+        for env, i in zip(envs, part):
+            o, reward, terminated, truncated, info = env.step(actions[i])
+            done = terminated or truncated
+            if done:
+                info["TimeLimit.truncated"] = truncated and not terminated
+                info["terminal_observation"] = o
+                o, reset_info = env.reset()
+                done_infos.append((i, info, reset_info))
+            obs[i] = o
+            rewards[i] = reward
+            dones[i] = done
+        reply(done_infos)
+    elif cmd == "reset":
+        obs, infos = arr["obs"], []
+        for env, i, (s, o) in zip(envs, part, data):
+            obs[i], info = env.reset(seed=s, **({"options": o} if o else {}))
+            infos.append(info)
+        reply(infos)
+    else:
+        return _serve(cmd, data, envs, reply)
+    return True
+
+
 def _shared_worker(remote, parent_remote, fns: CloudpickleWrapper, part: list[int], names: dict, shapes: dict) -> None:
     """Step the environments `part` of the batch, exchanging arrays through shared memory."""
     from multiprocessing import shared_memory
@@ -173,37 +207,33 @@ def _shared_worker(remote, parent_remote, fns: CloudpickleWrapper, part: list[in
     envs = [fn() for fn in fns.var]
     blocks = {k: shared_memory.SharedMemory(name=v) for k, v in names.items()}
     arr = {k: np.ndarray(shapes[k][0], dtype=shapes[k][1], buffer=blocks[k].buf) for k in blocks}
-    obs, actions, rewards, dones = arr["obs"], arr["actions"], arr["rewards"], arr["dones"]
     try:
         while True:
             cmd, data = remote.recv()
-            if cmd == "step":
-                done_infos = []
-                for env, i in zip(envs, part):
-                    o, reward, terminated, truncated, info = env.step(actions[i])
-                    done = terminated or truncated
-                    if done:
-                        info["TimeLimit.truncated"] = truncated and not terminated
-                        info["terminal_observation"] = o
-                        o, reset_info = env.reset()
-                        done_infos.append((i, info, reset_info))
-                    obs[i] = o
-                    rewards[i] = reward
-                    dones[i] = done
-                remote.send(done_infos)
-            elif cmd == "reset":
-                infos = []
-                for env, i, (s, o) in zip(envs, part, data):
-                    obs[i], info = env.reset(seed=s, **({"options": o} if o else {}))
-                    infos.append(info)
-                remote.send(infos)
-            elif not _serve(cmd, data, envs, remote):  # closed
+            if not _answer_shared(cmd, data, envs, part, arr, remote.send):  # closed
+                remote.close()
                 return
     except (KeyboardInterrupt, EOFError):
         pass
     finally:
         for block in blocks.values():
             block.close()
+
+
+class _InProcess:
+    """A worker in the calling process, behind a connection's `send` and `recv`: `send` answers the
+    command at once, here, and `recv` returns the answer."""
+
+    def __init__(self, envs: list, part: list[int], arr: dict[str, np.ndarray]):
+        self._envs, self._part, self._arr = envs, part, arr
+        self._answers: list[Any] = []
+
+    def send(self, message) -> None:
+        cmd, data = message
+        _answer_shared(cmd, data, self._envs, self._part, self._arr, self._answers.append)
+
+    def recv(self) -> Any:
+        return self._answers.pop(0)
 
 
 class SharedMemoryVecEnv(BatchedSubprocVecEnv):
@@ -213,9 +243,15 @@ class SharedMemoryVecEnv(BatchedSubprocVecEnv):
     The infos of the other environments are empty dicts: SB3's PPO and VecMonitor, and the
     training callbacks, read infos only where an episode ended (success, termination, energy,
     `terminal_observation`, `TimeLimit.truncated`).
+
+    With `in_process`, the last of the `n_workers` slices steps in the calling process, after the
+    worker processes have been sent theirs: on 2 cores, one worker process and the caller step
+    the envs while the caller would otherwise only wait, with one process fewer to wake and
+    schedule (`benchmarks/train_throughput.py`). The trajectories are the same either way.
     """
 
-    def __init__(self, env_fns: list[Callable[[], gym.Env]], n_workers: int = 2, start_method: str = "forkserver"):
+    def __init__(self, env_fns: list[Callable[[], gym.Env]], n_workers: int = 2, start_method: str = "forkserver",
+                 in_process: bool = False):
         from multiprocessing import shared_memory
 
         probe = env_fns[0]()
@@ -232,7 +268,7 @@ class SharedMemoryVecEnv(BatchedSubprocVecEnv):
         self._slices = [list(s) for s in np.array_split(np.arange(n), n_workers)]
         ctx = mp.get_context(start_method)
         self.remotes, self.processes = [], []
-        for part in self._slices:
+        for part in self._slices[:-1] if in_process else self._slices:
             remote, work_remote = ctx.Pipe()
             proc = ctx.Process(target=_shared_worker, daemon=True,
                                args=(work_remote, remote, CloudpickleWrapper([env_fns[i] for i in part]), part, names, shapes))
@@ -240,6 +276,9 @@ class SharedMemoryVecEnv(BatchedSubprocVecEnv):
             work_remote.close()
             self.remotes.append(remote)
             self.processes.append(proc)
+        if in_process:  # last, so that `step_async` has sent the worker processes theirs first
+            part = self._slices[-1]
+            self.remotes.append(_InProcess([env_fns[i]() for i in part], part, self._arr))
         VecEnv.__init__(self, n, observation_space, action_space)
         self.closed = False
 

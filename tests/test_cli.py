@@ -174,7 +174,7 @@ def test_help_shows_defaults_written_in_brackets():
     assert result.exit_code == 0
     assert f"Total agent steps (40-ms decisions) [default: {defaults.steps:,}, the paper's budget, or the resumed run's]" in text
     assert f"Parallel environments [default: {defaults.n_envs}]" in text
-    assert f"[default: {defaults.vec_env}]" in text and f"vec envs [default: {defaults.workers}]" in text
+    assert f"[default: {defaults.vec_env}]" in text and f"one process each (inline: this one included) [default: {defaults.workers}]" in text
     result = runner.invoke(app, ["report", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})
     text = " ".join(result.output.replace("\u2502", " ").split())
     assert result.exit_code == 0 and "one in the store [default: A, or the first trained policy]" in text

@@ -377,7 +377,10 @@ def test_every_shipped_policy_and_committed_run_reproduces_from_its_config_json(
         recorded = json.loads(path.read_text())
         result = runner.invoke(app, shlex.split(recorded["reproduce"])[1:])
         assert result.exit_code == 0, (path, result.output)
-        assert seen[-1] == dataclasses.replace(saved_config(path.parent), tensorboard=""), path
+        # The vec env's kind and slices are how fast, not what: every kind steps the same trajectories
+        # (tests/test_vec_env.py), so a run made on the "shared" default reproduces on "inline".
+        assert seen[-1] == dataclasses.replace(saved_config(path.parent), tensorboard="", vec_env=seen[-1].vec_env,
+                                               workers=seen[-1].workers), path
     # The defaults are the from-scratch recipe: a run of them needs no setting but its name and seed.
     assert reproduce_command(TrainConfig(name="T", seed=2)) == (
         "cranebench train --name T --seed 2 --steps 17500000 --policies-dir checkpoints")

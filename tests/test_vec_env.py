@@ -6,7 +6,7 @@ import pytest
 from cranebench.training import TrainConfig, make_vec_env
 
 
-@pytest.mark.parametrize("kind", ["batched", "shared"])
+@pytest.mark.parametrize("kind", ["batched", "shared", "inline"])
 def test_worker_vec_envs_match_dummy(kind):
     """The same seeds and actions give the same trajectories, episode ends included, in the
     worker-process vec envs and the in-process one."""
@@ -33,8 +33,8 @@ def test_worker_vec_envs_match_dummy(kind):
             assert ib[i]["termination"] == ia[i]["termination"] and all(ib[i]["episode"][k] == ia[i]["episode"][k] for k in "rl")
             np.testing.assert_array_equal(ib[i]["terminal_observation"], ia[i]["terminal_observation"])
     assert ends >= 1
-    b.env_method("set_lesson", 5, indices=[1])
-    assert b.get_attr("lesson") == [0, 5, 0]
+    b.env_method("set_lesson", 5, indices=[1, 2])  # "inline": env 2 steps in this process
+    assert b.get_attr("lesson") == [0, 5, 5]
     a.close()
     b.close()
 
