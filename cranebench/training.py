@@ -166,8 +166,8 @@ class TrainConfig:
     # stepping the last itself and a worker process each of the others, arrays through shared
     # memory), "shared" (as inline, every slice in a worker process), "batched" (as shared, arrays
     # pickled), "dummy" (one process) or "subproc" (a process per env); every kind gives the
-    # in-process trajectories (tests/test_vec_env.py). On 2 cores "inline" trains 1.02-1.40x as
-    # fast as "shared" (`benchmarks/train_throughput.py --vec-env shared inline`, README).
+    # in-process trajectories (tests/test_vec_env.py). On 2 cores "inline" trains 1.19x as fast as
+    # "shared" (median of nine paired rounds, 0.92-1.53x; `benchmarks/train_throughput.py`, README).
     vec_env: str = "inline"
     workers: int = 2  # slices (processes, the training process included for "inline") of the worker vec envs
     # Torch threads during PPO's update (the rollout's forward passes keep 1, beside the workers).
@@ -195,8 +195,8 @@ class TrainConfig:
             (self.learning_rate > 0, f"learning_rate must be positive, got {self.learning_rate}"),
             (0 < self.advance_success <= 1, f"advance_success must be in (0, 1], got {self.advance_success}"),
             (self.advance_window > 0, f"advance_window must be positive, got {self.advance_window}"),
-            (self.vec_env in ("batched", "shared", "inline", "subproc", "dummy"),
-             f"vec_env must be 'batched', 'shared', 'inline', 'subproc' or 'dummy', got {self.vec_env!r}"),
+            (self.vec_env in VEC_ENVS,
+             f"vec_env must be {', '.join(map(repr, VEC_ENVS[:-1]))} or {VEC_ENVS[-1]!r}, got {self.vec_env!r}"),
             (self.workers > 0, f"workers must be positive, got {self.workers}"),
             (self.update_threads > 0, f"update_threads must be positive, got {self.update_threads}"),
             (self.init in INITS, f"init must be one of {', '.join(INITS)}, got {self.init!r}"),
@@ -513,6 +513,7 @@ def check_resumable(run_dir: Path, steps: int) -> None:
 
 
 # The settings that decide how a run executes, not what it trains: a resume may change them.
+VEC_ENVS = ("batched", "shared", "inline", "subproc", "dummy")  # TrainConfig.vec_env
 EXECUTION_SETTINGS = ("vec_env", "workers", "update_threads", "device", "tensorboard")
 # Options of `cranebench train` that set a field; every other field is set with --set FIELD=VALUE.
 _TRAIN_OPTIONS = {"name": "--name", "seed": "--seed", "steps": "--steps", "n_envs": "--envs",
