@@ -1,0 +1,143 @@
+"""Maintainers' step: average the weights of several fine-tunes of one policy (a "model soup",
+Wortsman et al., ICML 2022) into one policy folder.
+
+    python scripts/soup.py OUT INGREDIENT [INGREDIENT ...]
+
+Each INGREDIENT is a policy folder (`model.zip`, `vecnormalize.pkl`) of the same network, trained
+on from one parent so that their weights lie in one basin (a soup of unrelated runs averages
+nothing useful). Every ingredient normalizes its observations with its own running statistics,
+so averaging the raw weights would mix inputs on different scales: the first layer of each of the
+actor's and critic's networks is first re-expressed for the first ingredient's statistics (exact
+wherever VecNormalize's clip does not bind: for W (x - m_i) / s_i + b, W s_0 / s_i and
+b + W (m_0 - m_i) / s_i), then every parameter is averaged with equal weights. OUT gets the
+first ingredient's statistics and config, and in `metadata.json` the ingredients with their
+hashes, the steps at which each was saved and the command that trained it (for a `best/`, the
+whole run's), and the command that made the soup. No `cranebench` command writes `policies/`; a soup is
+shipped, where it is, with `cp -r OUT policies/`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import pickle
+import shlex
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cranebench.artifacts import BEST_DIR, CONFIG_FILE, META_FILE, MODEL_FILE, NORM_FILE, STATE_FILE
+
+
+class SoupError(ValueError):
+    """Ingredients that cannot be averaged, in words."""
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _config(folder: Path) -> Path | None:
+    for candidate in (folder / CONFIG_FILE, folder.parent / CONFIG_FILE if folder.name == BEST_DIR else None):
+        if candidate is not None and candidate.exists():
+            return candidate
+    return None
+
+
+def _steps(folder: Path) -> int | None:
+    """The agent steps at which a run's weights (or its best checkpoint, `best/`) were saved."""
+    state = folder / STATE_FILE
+    return json.loads(state.read_text()).get("steps") if state.exists() else None
+
+
+def first_layers(state: dict) -> list[str]:
+    """The weights that read the normalized observation: layer 0 of each of SB3's MLP extractor nets."""
+    return [k for k in state if k.startswith("mlp_extractor.") and k.endswith("_net.0.weight")]
+
+
+def re_express(state: dict, stats, target, epsilon: float) -> dict:
+    """`state`'s parameters (float64) computing the same function of the raw observation when its
+    inputs are normalized with `target`'s mean and variance instead of `stats`'s."""
+    s_i, s_0 = np.sqrt(stats.var + epsilon), np.sqrt(target.var + epsilon)
+    scale = torch.from_numpy(s_0 / s_i)
+    shift = torch.from_numpy((target.mean - stats.mean) / s_i)
+    out = {k: v.detach().double().clone() for k, v in state.items()}
+    for w in first_layers(state):
+        b = w[: -len("weight")] + "bias"
+        out[b] = out[b] + out[w] @ shift  # uses the ingredient's own W
+        out[w] = out[w] * scale[None, :]
+    return out
+
+
+def soup(out: Path, ingredients: list[Path]) -> dict:
+    from stable_baselines3 import PPO
+
+    if len(ingredients) < 2:
+        raise SoupError(f"a soup needs at least 2 ingredients, got {len(ingredients)}")
+    for p in ingredients:
+        if not (p / MODEL_FILE).exists() or not (p / NORM_FILE).exists():
+            raise SoupError(f"{p} is not a policy folder: it needs {MODEL_FILE} and {NORM_FILE}")
+    models = [PPO.load(p / MODEL_FILE, device="cpu") for p in ingredients]
+    norms = [pickle.loads((p / NORM_FILE).read_bytes()) for p in ingredients]
+    states = [m.policy.state_dict() for m in models]
+    shapes = {k: tuple(v.shape) for k, v in states[0].items()}
+    for p, state, norm in zip(ingredients[1:], states[1:], norms[1:]):
+        if {k: tuple(v.shape) for k, v in state.items()} != shapes:
+            raise SoupError(f"{p} has another network than {ingredients[0]}; every ingredient must share one")
+        if (norm.clip_obs, norm.epsilon) != (norms[0].clip_obs, norms[0].epsilon):
+            raise SoupError(f"{p} normalizes with clip {norm.clip_obs} / epsilon {norm.epsilon}, "
+                            f"{ingredients[0]} with {norms[0].clip_obs} / {norms[0].epsilon}")
+    if not first_layers(states[0]):
+        raise SoupError(f"{ingredients[0]}: no first layer found (expected mlp_extractor.*_net.0.weight)")
+    n_stacks = set()
+    for p in ingredients:
+        cfg = _config(p)
+        n_stacks.add(json.loads(cfg.read_text())["config"].get("n_stack", 8) if cfg else 8)
+    if len(n_stacks) > 1:
+        raise SoupError(f"the ingredients stack different numbers of frames ({sorted(n_stacks)})")
+
+    target = norms[0].obs_rms
+    expressed = [re_express(s, n.obs_rms, target, n.epsilon) for s, n in zip(states, norms)]
+    mean = {k: torch.stack([e[k] for e in expressed]).mean(0).to(states[0][k].dtype) for k in states[0]}
+    models[0].policy.load_state_dict(mean)
+
+    out.mkdir(parents=True, exist_ok=True)
+    models[0].save(out / MODEL_FILE)
+    shutil.copy2(ingredients[0] / NORM_FILE, out / NORM_FILE)
+    cfg = _config(ingredients[0])
+    if cfg:
+        shutil.copy2(cfg, out / CONFIG_FILE)
+    meta = {
+        "soup": True,
+        "command": shlex.join(["python", "scripts/soup.py", str(out), *map(str, ingredients)]),
+        "selected": f"the equal-weight average of {len(ingredients)} policies' weights, first layers re-expressed "
+                    f"for the observation statistics of {ingredients[0]}",
+        "ingredients": [
+            {"path": str(p), "model_sha256": _sha256(p / MODEL_FILE), "vecnormalize_sha256": _sha256(p / NORM_FILE),
+             "steps": _steps(p), "reproduce": json.loads(c.read_text()).get("reproduce") if (c := _config(p)) else None}
+            for p in ingredients
+        ],
+    }
+    (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    return meta
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path)
+    parser.add_argument("ingredients", type=Path, nargs="+")
+    args = parser.parse_args()
+    try:
+        meta = soup(args.out, args.ingredients)
+    except SoupError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print(f"{args.out}: {meta['selected']}")
+
+
+if __name__ == "__main__":
+    main()

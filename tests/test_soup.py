@@ -1,0 +1,98 @@
+"""scripts/soup.py: the average of policies, each first re-expressed for one set of observation
+statistics, computes what its ingredients compute."""
+
+import importlib.util
+import json
+import pickle
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "soup.py"
+
+
+def _soup_module():
+    spec = importlib.util.spec_from_file_location("soup", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _venv(mean, var):
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), norm_obs=True, norm_reward=False)
+    venv.obs_rms.mean, venv.obs_rms.var = np.asarray(mean, float), np.asarray(var, float)
+    return venv
+
+
+def _save(folder: Path, model: PPO, venv: VecNormalize, n_stack: int = 8) -> Path:
+    folder.mkdir(parents=True)
+    model.save(folder / "model.zip")
+    venv.save(str(folder / "vecnormalize.pkl"))
+    (folder / "config.json").write_text(json.dumps({"config": {"n_stack": n_stack}, "reproduce": f"train {folder.name}"}))
+    return folder
+
+
+def _act_and_value(folder: Path, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    model = PPO.load(folder / "model.zip", device="cpu")
+    norm = pickle.loads((folder / "vecnormalize.pkl").read_bytes())
+    x = torch.as_tensor(norm.normalize_obs(raw), dtype=torch.float32)
+    with torch.no_grad():
+        return (model.policy.get_distribution(x).distribution.mean.numpy(), model.policy.predict_values(x).numpy())
+
+
+def test_a_soup_of_one_policy_under_two_normalizations_is_that_policy(tmp_path):
+    soup = _soup_module()
+    venv1 = _venv([0.3, -0.2, 1.0], [0.5, 2.0, 4.0])
+    model = PPO("MlpPolicy", venv1, seed=0, device="cpu")
+    a = _save(tmp_path / "a", model, venv1)
+    # The same function of the raw observation, written for other statistics.
+    venv2 = _venv([-0.1, 0.4, -2.0], [1.5, 0.3, 9.0])
+    expressed = soup.re_express(model.policy.state_dict(), venv1.obs_rms, venv2.obs_rms, venv1.epsilon)
+    model.policy.load_state_dict({k: v.float() for k, v in expressed.items()})
+    b = _save(tmp_path / "b", model, venv2)
+
+    raw = np.random.default_rng(0).normal([0.0, 0.0, 0.0], [1.0, 1.0, 3.0], size=(64, 3))
+    act_a, value_a = _act_and_value(a, raw)
+    act_b, value_b = _act_and_value(b, raw)
+    np.testing.assert_allclose(act_b, act_a, atol=1e-5)  # the re-expression is exact (no clip binds)
+    meta = soup.soup(tmp_path / "s", [a, b])
+    act_s, value_s = _act_and_value(tmp_path / "s", raw)
+    np.testing.assert_allclose(act_s, act_a, atol=1e-5)
+    np.testing.assert_allclose(value_s, value_a, atol=1e-4)
+    assert [i["reproduce"] for i in meta["ingredients"]] == ["train a", "train b"]
+    assert json.loads((tmp_path / "s" / "config.json").read_text())["config"]["n_stack"] == 8
+
+
+def test_a_soup_averages_the_weights_of_two_policies_with_one_normalization(tmp_path):
+    soup = _soup_module()
+    venv = _venv([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+    m1, m2 = PPO("MlpPolicy", venv, seed=1, device="cpu"), PPO("MlpPolicy", venv, seed=2, device="cpu")
+    a, b = _save(tmp_path / "a", m1, venv), _save(tmp_path / "b", m2, venv)
+    soup.soup(tmp_path / "s", [a, b])
+    mixed = PPO.load(tmp_path / "s" / "model.zip", device="cpu").policy.state_dict()
+    for k in ("action_net.weight", "mlp_extractor.policy_net.0.weight", "value_net.bias", "log_std"):
+        expected = (m1.policy.state_dict()[k] + m2.policy.state_dict()[k]) / 2
+        torch.testing.assert_close(mixed[k], expected)
+    assert not torch.equal(m1.policy.state_dict()["action_net.weight"], m2.policy.state_dict()["action_net.weight"])
+
+
+def test_ingredients_that_cannot_be_averaged_are_refused_in_words(tmp_path):
+    soup = _soup_module()
+    venv = _venv([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])
+    a = _save(tmp_path / "a", PPO("MlpPolicy", venv, seed=1, device="cpu"), venv)
+    small = _save(tmp_path / "b", PPO("MlpPolicy", venv, seed=1, device="cpu", policy_kwargs={"net_arch": [8]}), venv)
+    other_stack = _save(tmp_path / "c", PPO("MlpPolicy", venv, seed=2, device="cpu"), venv, n_stack=4)
+    with pytest.raises(soup.SoupError, match="another network"):
+        soup.soup(tmp_path / "s", [a, small])
+    with pytest.raises(soup.SoupError, match="different numbers of frames"):
+        soup.soup(tmp_path / "s", [a, other_stack])
+    with pytest.raises(soup.SoupError, match="at least 2"):
+        soup.soup(tmp_path / "s", [a])
+    with pytest.raises(soup.SoupError, match="not a policy folder"):
+        soup.soup(tmp_path / "s", [a, tmp_path / "missing"])
+    assert not (tmp_path / "s").exists()
