@@ -10,7 +10,8 @@ so averaging the raw weights would mix inputs on different scales: the first lay
 actor's and critic's networks is first re-expressed for the first ingredient's statistics (exact
 wherever VecNormalize's clip does not bind: for W (x - m_i) / s_i + b, W s_0 / s_i and
 b + W (m_0 - m_i) / s_i), then every parameter is averaged with equal weights. OUT gets the
-first ingredient's statistics and config, and in `metadata.json` the ingredients with their
+first ingredient's statistics and network settings (`config.json`, whose `reproduce` is the soup's
+own command), and in `metadata.json` the ingredients with their
 hashes, the steps at which each was saved and the command that trained it (for a `best/`, the
 whole run's), and the command that made the soup. No `cranebench` command writes `policies/`; a soup is
 shipped, where it is, with `cp -r OUT policies/`.
@@ -108,12 +109,16 @@ def soup(out: Path, ingredients: list[Path]) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     models[0].save(out / MODEL_FILE)
     shutil.copy2(ingredients[0] / NORM_FILE, out / NORM_FILE)
+    command = shlex.join(["python", "scripts/soup.py", str(out), *map(str, ingredients)])
     cfg = _config(ingredients[0])
-    if cfg:
-        shutil.copy2(cfg, out / CONFIG_FILE)
+    # The network's settings (n_stack, net_arch, ...) are the first ingredient's; what makes this
+    # folder is the soup's command, not that ingredient's training command.
+    settings = json.loads(cfg.read_text()).get("config", {}) if cfg else {}
+    (out / CONFIG_FILE).write_text(json.dumps({"config": settings, "reproduce": command,
+                                               "soup_of": [str(p) for p in ingredients]}, indent=2) + "\n")
     meta = {
         "soup": True,
-        "command": shlex.join(["python", "scripts/soup.py", str(out), *map(str, ingredients)]),
+        "command": command,
         "selected": f"the equal-weight average of {len(ingredients)} policies' weights, first layers re-expressed "
                     f"for the observation statistics of {ingredients[0]}",
         "ingredients": [

@@ -65,7 +65,9 @@ def test_a_soup_of_one_policy_under_two_normalizations_is_that_policy(tmp_path):
     np.testing.assert_allclose(act_s, act_a, atol=1e-5)
     np.testing.assert_allclose(value_s, value_a, atol=1e-4)
     assert [i["reproduce"] for i in meta["ingredients"]] == ["train a", "train b"]
-    assert json.loads((tmp_path / "s" / "config.json").read_text())["config"]["n_stack"] == 8
+    config = json.loads((tmp_path / "s" / "config.json").read_text())
+    assert config["config"]["n_stack"] == 8 and config["reproduce"] == meta["command"]
+    assert config["reproduce"].startswith("python scripts/soup.py ")
 
 
 def test_a_soup_averages_the_weights_of_two_policies_with_one_normalization(tmp_path):
