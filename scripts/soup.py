@@ -1,7 +1,7 @@
 """Maintainers' step: average the weights of several fine-tunes of one policy (a "model soup",
 Wortsman et al., ICML 2022) into one policy folder.
 
-    python scripts/soup.py OUT INGREDIENT [INGREDIENT ...]
+    python scripts/soup.py OUT INGREDIENT [INGREDIENT ...] [--aim-depth D]
 
 Each INGREDIENT is a policy folder (`model.zip`, `vecnormalize.pkl`) of the same network, trained
 on from one parent so that their weights lie in one basin (a soup of unrelated runs averages
@@ -14,7 +14,9 @@ first ingredient's statistics and network settings (`config.json`, whose `reprod
 own command), and in `metadata.json` the ingredients with their
 hashes, the steps at which each was saved and the command that trained it (for a `best/`, the
 whole run's), and the command that made the soup. No `cranebench` command writes `policies/`; a soup is
-shipped, where it is, with `cp -r OUT policies/`.
+shipped, where it is, with `cp -r OUT policies/`. `--aim-depth D` then shifts the soup's first
+layers as `cranebench train --set aim_depth_m=D` shifts a start network (`aim_deeper`): it acts as
+it would on the log seen D metres lower, a deeper grasp.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import pickle
 import shlex
 import shutil
@@ -74,9 +77,13 @@ def re_express(state: dict, stats, target, epsilon: float) -> dict:
     return out
 
 
-def soup(out: Path, ingredients: list[Path]) -> dict:
+def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0) -> dict:
     from stable_baselines3 import PPO
 
+    from cranebench.training import aim_deeper
+
+    if not (math.isfinite(aim_depth_m) and abs(aim_depth_m) <= 0.5):
+        raise SoupError(f"--aim-depth must be a depth in metres within [-0.5, 0.5], got {aim_depth_m}")
     if len(ingredients) < 2:
         raise SoupError(f"a soup needs at least 2 ingredients, got {len(ingredients)}")
     for p in ingredients:
@@ -100,16 +107,20 @@ def soup(out: Path, ingredients: list[Path]) -> dict:
         n_stacks.add(json.loads(cfg.read_text())["config"].get("n_stack", 8) if cfg else 8)
     if len(n_stacks) > 1:
         raise SoupError(f"the ingredients stack different numbers of frames ({sorted(n_stacks)})")
+    n_stack = n_stacks.pop()
 
     target = norms[0].obs_rms
     expressed = [re_express(s, n.obs_rms, target, n.epsilon) for s, n in zip(states, norms)]
     mean = {k: torch.stack([e[k] for e in expressed]).mean(0).to(states[0][k].dtype) for k in states[0]}
     models[0].policy.load_state_dict(mean)
+    if aim_depth_m:
+        aim_deeper(models[0].policy, norms[0], n_stack, aim_depth_m)
 
     out.mkdir(parents=True, exist_ok=True)
     models[0].save(out / MODEL_FILE)
     shutil.copy2(ingredients[0] / NORM_FILE, out / NORM_FILE)
-    command = shlex.join(["python", "scripts/soup.py", str(out), *map(str, ingredients)])
+    command = shlex.join(["python", "scripts/soup.py", str(out), *map(str, ingredients),
+                          *(["--aim-depth", f"{aim_depth_m:g}"] if aim_depth_m else [])])
     cfg = _config(ingredients[0])
     # The network's settings (n_stack, net_arch, ...) are the first ingredient's; what makes this
     # folder is the soup's command, not that ingredient's training command.
@@ -120,7 +131,9 @@ def soup(out: Path, ingredients: list[Path]) -> dict:
         "soup": True,
         "command": command,
         "selected": f"the equal-weight average of {len(ingredients)} policies' weights, first layers re-expressed "
-                    f"for the observation statistics of {ingredients[0]}",
+                    f"for the observation statistics of {ingredients[0]}"
+                    + (f", then aimed {aim_depth_m * 100:g} cm deeper" if aim_depth_m else ""),
+        "aim_depth_m": aim_depth_m,
         "ingredients": [
             {"path": str(p), "model_sha256": _sha256(p / MODEL_FILE), "vecnormalize_sha256": _sha256(p / NORM_FILE),
              "steps": _steps(p), "reproduce": json.loads(c.read_text()).get("reproduce") if (c := _config(p)) else None}
@@ -135,9 +148,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path)
     parser.add_argument("ingredients", type=Path, nargs="+")
+    parser.add_argument("--aim-depth", type=float, default=0.0, help="aim the soup this many metres deeper")
     args = parser.parse_args()
     try:
-        meta = soup(args.out, args.ingredients)
+        meta = soup(args.out, args.ingredients, args.aim_depth)
     except SoupError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -98,3 +98,39 @@ def test_ingredients_that_cannot_be_averaged_are_refused_in_words(tmp_path):
     with pytest.raises(soup.SoupError, match="not a policy folder"):
         soup.soup(tmp_path / "s", [a, tmp_path / "missing"])
     assert not (tmp_path / "s").exists()
+
+
+class _CraneShaped(gym.Env):
+    """The crane's observation (8 frames of 30) and action shapes, nothing else."""
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (240,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(240, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(240, np.float32), 0.0, True, False, {}
+
+
+def test_an_aimed_soup_is_the_soup_aimed_as_training_aims_a_start_network(tmp_path):
+    from cranebench.training import aim_deeper
+
+    soup = _soup_module()
+    rng = np.random.default_rng(3)
+    venv = VecNormalize(DummyVecEnv([_CraneShaped]), norm_obs=True, norm_reward=False)
+    venv.obs_rms.mean, venv.obs_rms.var = rng.normal(size=240), rng.uniform(0.5, 2.0, 240)
+    a = _save(tmp_path / "a", PPO("MlpPolicy", venv, seed=1, device="cpu"), venv)
+    b = _save(tmp_path / "b", PPO("MlpPolicy", venv, seed=2, device="cpu"), venv)
+    soup.soup(tmp_path / "plain", [a, b])
+    meta = soup.soup(tmp_path / "aimed", [a, b], aim_depth_m=0.08)
+    plain = PPO.load(tmp_path / "plain" / "model.zip", device="cpu")
+    aim_deeper(plain.policy, venv, 8, 0.08)
+    aimed = PPO.load(tmp_path / "aimed" / "model.zip", device="cpu").policy.state_dict()
+    for k, v in plain.policy.state_dict().items():
+        torch.testing.assert_close(aimed[k], v)
+    assert not torch.equal(aimed["mlp_extractor.policy_net.0.bias"],
+                           PPO.load(tmp_path / "plain" / "model.zip", device="cpu").policy.state_dict()[
+                               "mlp_extractor.policy_net.0.bias"])
+    assert meta["aim_depth_m"] == 0.08 and meta["command"].endswith("--aim-depth 0.08")
+    with pytest.raises(soup.SoupError, match=r"within \[-0.5, 0.5\], got 2.0"):
+        soup.soup(tmp_path / "bad", [a, b], aim_depth_m=2.0)
