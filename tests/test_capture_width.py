@@ -1,24 +1,16 @@
 """scripts/capture_width.py: the offset lands in the log's frame, and its prediction under position
 noise is the mean of the success curve over the sphere's vertical extent."""
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "capture_width.py"
+from conftest import load_script
 
 
 @pytest.fixture(scope="module")
 def capture():
-    spec = importlib.util.spec_from_file_location("capture_width", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_script("capture_width")
 
 
 def test_a_step_curve_predicts_its_share_of_the_sphere(capture):

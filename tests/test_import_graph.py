@@ -1,12 +1,11 @@
 """The package's import graph (scripts/import_graph.py): no cycle, no arrow back up the pipeline."""
 
-import importlib.util
 from pathlib import Path
 
+from conftest import load_script
+
 ROOT = Path(__file__).resolve().parent.parent
-_spec = importlib.util.spec_from_file_location("import_graph", ROOT / "scripts" / "import_graph.py")
-ig = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(ig)
+ig = load_script("import_graph")
 
 
 def test_the_package_has_no_cycle_and_no_back_arrow():

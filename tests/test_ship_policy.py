@@ -1,19 +1,14 @@
 """scripts/ship_policy.py: a run's best checkpoint becomes a policy folder, its logs beside it."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "ship_policy.py"
+from conftest import load_script
 
 
 def _ship_module():
-    spec = importlib.util.spec_from_file_location("ship_policy", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("ship_policy")
 
 
 def _run(root: Path, finished: bool) -> Path:

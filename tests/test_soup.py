@@ -1,7 +1,6 @@
 """scripts/soup.py: the average of policies, each first re-expressed for one set of observation
 statistics, computes what its ingredients compute."""
 
-import importlib.util
 import json
 import pickle
 from pathlib import Path
@@ -10,17 +9,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import load_script
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "soup.py"
-
 
 def _soup_module():
-    spec = importlib.util.spec_from_file_location("soup", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("soup")
 
 
 def _venv(mean, var):
