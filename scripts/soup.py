@@ -80,6 +80,7 @@ def re_express(state: dict, stats, target, epsilon: float) -> dict:
 def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0) -> dict:
     from stable_baselines3 import PPO
 
+    from cranebench.policies import resolve
     from cranebench.training import aim_deeper
 
     if not (math.isfinite(aim_depth_m) and abs(aim_depth_m) <= 0.5):
@@ -101,10 +102,8 @@ def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0) -> dict:
                             f"{ingredients[0]} with {norms[0].clip_obs} / {norms[0].epsilon}")
     if not first_layers(states[0]):
         raise SoupError(f"{ingredients[0]}: no first layer found (expected mlp_extractor.*_net.0.weight)")
-    n_stacks = set()
-    for p in ingredients:
-        cfg = _config(p)
-        n_stacks.add(json.loads(cfg.read_text())["config"].get("n_stack", 8) if cfg else 8)
+    # Frames per observation, as `cranebench eval` reads them (a `best/` from its run's config).
+    n_stacks = {resolve(str(p)).n_stack for p in ingredients}
     if len(n_stacks) > 1:
         raise SoupError(f"the ingredients stack different numbers of frames ({sorted(n_stacks)})")
     n_stack = n_stacks.pop()
