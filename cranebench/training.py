@@ -766,6 +766,46 @@ def aim_deeper(policy, venv, n_stack: int, depth_m: float) -> None:
             first.bias += first.weight @ shift
 
 
+def yaw_turn(yaw_rad: float, n_stack: int) -> np.ndarray:
+    """The linear map of a raw observation (`n_stack` frames) that turns the observed log by `yaw_rad`
+    about the vertical, as `orientation-noise` with that offset does: its quaternion (w, x, y, z)
+    left-multiplied by (cos(yaw/2), 0, 0, sin(yaw/2)), and the derived (sin, cos) of twice the
+    grapple-to-log yaw turned by -2 yaw. Exact while the turned quaternion keeps w >= 0 (a log
+    yaw within +-180 deg less the turn; the env keeps w >= 0 by flipping the sign)."""
+    from cranebench.observation import COLUMN_NAMES, FRAME_SIZE
+
+    c, s = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    quat = np.array([[c, 0.0, 0.0, -s], [0.0, c, -s, 0.0], [0.0, s, c, 0.0], [s, 0.0, 0.0, c]])
+    c2, s2 = math.cos(2 * yaw_rad), math.sin(2 * yaw_rad)
+    yaw = np.array([[c2, -s2], [s2, c2]])  # (sin d, cos d) -> (sin(d - 2 yaw), cos(d - 2 yaw))
+    q0, y0 = COLUMN_NAMES.index("log_qw"), COLUMN_NAMES.index("yaw_sin")
+    turn = np.eye(n_stack * FRAME_SIZE)
+    for k in range(n_stack):
+        qa, ya = k * FRAME_SIZE + q0, k * FRAME_SIZE + y0
+        turn[qa:qa + 4, qa:qa + 4] = quat
+        turn[ya:ya + 2, ya:ya + 2] = yaw
+    return turn
+
+
+def aim_yaw(policy, venv, n_stack: int, yaw_rad: float) -> None:
+    """Re-express the first layer of `policy`'s actor and critic so that, on observations normalized
+    by `venv`'s statistics, they act as before on the same observation with the log seen turned by
+    `yaw_rad` (`yaw_turn`): for a first layer W n + b on n = (x - m) / s, W S^-1 T S and
+    b + W S^-1 (T - I) m. Exact wherever neither input is clipped by the normalization."""
+    import torch
+
+    s = np.sqrt(venv.obs_rms.var + venv.epsilon)
+    turn = yaw_turn(yaw_rad, n_stack)
+    scaled = torch.as_tensor(turn * s[None, :] / s[:, None])  # S^-1 T S
+    offset = torch.as_tensor((turn @ venv.obs_rms.mean - venv.obs_rms.mean) / s)  # S^-1 (T - I) m
+    with torch.no_grad():
+        for net in (policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net):
+            first = net[0]
+            w = first.weight.double()
+            first.bias += (w @ offset).to(first.bias.dtype)
+            first.weight.copy_((w @ scaled).to(first.weight.dtype))
+
+
 def _clone_demonstrator(config: TrainConfig, model, venv, lesson: int, run_dir: Path) -> None:
     from cranebench import demonstrations
 

@@ -1,7 +1,7 @@
 """Maintainers' step: average the weights of several fine-tunes of one policy (a "model soup",
 Wortsman et al., ICML 2022) into one policy folder.
 
-    python scripts/soup.py OUT INGREDIENT [INGREDIENT ...] [--aim-depth D]
+    python scripts/soup.py OUT INGREDIENT [INGREDIENT ...] [--aim-depth D] [--aim-yaw DEG]
 
 Each INGREDIENT is a policy folder (`model.zip`, `vecnormalize.pkl`) of the same network, trained
 on from one parent so that their weights lie in one basin (a soup of unrelated runs averages
@@ -16,7 +16,10 @@ hashes, the steps at which each was saved and the command that trained it (for a
 whole run's), and the command that made the soup. No `cranebench` command writes `policies/`; a soup is
 shipped, where it is, with `cp -r OUT policies/`. `--aim-depth D` then shifts the soup's first
 layers as `cranebench train --set aim_depth_m=D` shifts a start network (`aim_deeper`): it acts as
-it would on the log seen D metres lower, a deeper grasp.
+it would on the log seen D metres lower, a deeper grasp. `--aim-yaw DEG` re-expresses them
+(`aim_yaw`) so that it acts as it would on the log seen turned DEG degrees about the vertical, as
+`orientation-noise` with that offset turns it: for a policy whose grasps tolerate more yaw error
+on one side than on the other.
 """
 
 from __future__ import annotations
@@ -77,14 +80,16 @@ def re_express(state: dict, stats, target, epsilon: float) -> dict:
     return out
 
 
-def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0) -> dict:
+def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0, aim_yaw_deg: float = 0.0) -> dict:
     from stable_baselines3 import PPO
 
     from cranebench.policies import resolve
-    from cranebench.training import aim_deeper
+    from cranebench.training import aim_deeper, aim_yaw
 
     if not (math.isfinite(aim_depth_m) and abs(aim_depth_m) <= 0.5):
         raise SoupError(f"--aim-depth must be a depth in metres within [-0.5, 0.5], got {aim_depth_m}")
+    if not (math.isfinite(aim_yaw_deg) and abs(aim_yaw_deg) <= 45.0):
+        raise SoupError(f"--aim-yaw must be an angle in degrees within [-45, 45], got {aim_yaw_deg}")
     if len(ingredients) < 2:
         raise SoupError(f"a soup needs at least 2 ingredients, got {len(ingredients)}")
     for p in ingredients:
@@ -114,12 +119,15 @@ def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0) -> dict:
     models[0].policy.load_state_dict(mean)
     if aim_depth_m:
         aim_deeper(models[0].policy, norms[0], n_stack, aim_depth_m)
+    if aim_yaw_deg:
+        aim_yaw(models[0].policy, norms[0], n_stack, math.radians(aim_yaw_deg))
 
     out.mkdir(parents=True, exist_ok=True)
     models[0].save(out / MODEL_FILE)
     shutil.copy2(ingredients[0] / NORM_FILE, out / NORM_FILE)
     command = shlex.join(["python", "scripts/soup.py", str(out), *map(str, ingredients),
-                          *(["--aim-depth", f"{aim_depth_m:g}"] if aim_depth_m else [])])
+                          *(["--aim-depth", f"{aim_depth_m:g}"] if aim_depth_m else []),
+                          *(["--aim-yaw", f"{aim_yaw_deg:g}"] if aim_yaw_deg else [])])
     cfg = _config(ingredients[0])
     # The network's settings (n_stack, net_arch, ...) are the first ingredient's; what makes this
     # folder is the soup's command, not that ingredient's training command.
@@ -131,8 +139,10 @@ def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0) -> dict:
         "command": command,
         "selected": f"the equal-weight average of {len(ingredients)} policies' weights, first layers re-expressed "
                     f"for the observation statistics of {ingredients[0]}"
-                    + (f", then aimed {aim_depth_m * 100:g} cm deeper" if aim_depth_m else ""),
+                    + (f", then aimed {aim_depth_m * 100:g} cm deeper" if aim_depth_m else "")
+                    + (f", then aimed at the log turned {aim_yaw_deg:g} deg" if aim_yaw_deg else ""),
         "aim_depth_m": aim_depth_m,
+        "aim_yaw_deg": aim_yaw_deg,
         "ingredients": [
             {"path": str(p), "model_sha256": _sha256(p / MODEL_FILE), "vecnormalize_sha256": _sha256(p / NORM_FILE),
              "steps": _steps(p), "reproduce": json.loads(c.read_text()).get("reproduce") if (c := _config(p)) else None}
@@ -148,9 +158,11 @@ def main() -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("ingredients", type=Path, nargs="+")
     parser.add_argument("--aim-depth", type=float, default=0.0, help="aim the soup this many metres deeper")
+    parser.add_argument("--aim-yaw", type=float, default=0.0,
+                        help="aim the soup at the log turned this many degrees about the vertical")
     args = parser.parse_args()
     try:
-        meta = soup(args.out, args.ingredients, args.aim_depth)
+        meta = soup(args.out, args.ingredients, args.aim_depth, args.aim_yaw)
     except SoupError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None

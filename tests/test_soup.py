@@ -129,3 +129,27 @@ def test_an_aimed_soup_is_the_soup_aimed_as_training_aims_a_start_network(tmp_pa
     assert meta["aim_depth_m"] == 0.08 and meta["command"].endswith("--aim-depth 0.08")
     with pytest.raises(soup.SoupError, match=r"within \[-0.5, 0.5\], got 2.0"):
         soup.soup(tmp_path / "bad", [a, b], aim_depth_m=2.0)
+
+
+def test_a_soup_aimed_in_yaw_is_the_soup_re_expressed_by_aim_yaw(tmp_path):
+    import math
+
+    from cranebench.training import aim_deeper, aim_yaw
+
+    soup = _soup_module()
+    rng = np.random.default_rng(4)
+    venv = VecNormalize(DummyVecEnv([_CraneShaped]), norm_obs=True, norm_reward=False)
+    venv.obs_rms.mean, venv.obs_rms.var = rng.normal(size=240), rng.uniform(0.5, 2.0, 240)
+    a = _save(tmp_path / "a", PPO("MlpPolicy", venv, seed=1, device="cpu"), venv)
+    b = _save(tmp_path / "b", PPO("MlpPolicy", venv, seed=2, device="cpu"), venv)
+    soup.soup(tmp_path / "plain", [a, b])
+    meta = soup.soup(tmp_path / "aimed", [a, b], aim_depth_m=0.08, aim_yaw_deg=-4.0)
+    plain = PPO.load(tmp_path / "plain" / "model.zip", device="cpu")
+    aim_deeper(plain.policy, venv, 8, 0.08)
+    aim_yaw(plain.policy, venv, 8, math.radians(-4.0))
+    aimed = PPO.load(tmp_path / "aimed" / "model.zip", device="cpu").policy.state_dict()
+    for k, v in plain.policy.state_dict().items():
+        torch.testing.assert_close(aimed[k], v)
+    assert meta["aim_yaw_deg"] == -4.0 and meta["command"].endswith("--aim-depth 0.08 --aim-yaw -4")
+    with pytest.raises(soup.SoupError, match=r"within \[-45, 45\], got 90.0"):
+        soup.soup(tmp_path / "bad", [a, b], aim_yaw_deg=90.0)

@@ -307,6 +307,57 @@ def test_weights_init_can_restart_the_exploration_noise(tmp_path):
         TrainConfig(init="scripted", reset_log_std=True).validate()
 
 
+def test_yaw_turn_is_what_orientation_noise_does_to_the_observation():
+    """`yaw_turn(a)` applied to a nominal observation gives the observation of the same state under
+    `orientation-noise` with offset a (log quaternion and derived yaw features of all 8 frames)."""
+    import math
+
+    from cranebench.perturbations import OrientationNoise
+    from cranebench.training import yaw_turn
+
+    nominal, turned = CraneGraspEnv(), CraneGraspEnv(perturbations=[OrientationNoise(yaw_deg=7.0)])
+    o0, _ = nominal.reset(seed=5)
+    o1, _ = turned.reset(seed=5)
+    offset = turned.perturbation_values["yaw_offset_deg"]
+    assert abs(offset) == 7.0 and np.abs(o1 - o0).max() > 0.1
+    np.testing.assert_allclose(yaw_turn(math.radians(offset), 8) @ o0.astype(float), o1, rtol=0, atol=1e-6)
+
+
+def test_aim_yaw_makes_a_network_act_as_on_a_log_seen_turned():
+    """`aim_yaw`: the re-expressed actor and critic give, on an observation, what the original give on
+    the same observation with the log seen turned 6 deg; the turn moves the actions."""
+    import copy
+    import math
+
+    import torch
+
+    from cranebench.policies import _load_sb3_policy
+    from cranebench.training import aim_yaw, yaw_turn
+
+    ref = resolve("T-seed1")
+    policy = _load_sb3_policy(ref.model_path)
+    with open(ref.norm_path, "rb") as f:
+        norm = pickle.load(f)
+    rms = norm.obs_rms
+    env = CraneGraspEnv()
+    obs = np.array([env.reset(seed=s)[0] for s in range(16)], float)
+    turned = obs @ yaw_turn(math.radians(6.0), 8).T
+
+    def normalized(o):
+        return torch.as_tensor(np.clip((o - rms.mean) / np.sqrt(rms.var + norm.epsilon), -10, 10), dtype=torch.float32)
+
+    aimed = copy.deepcopy(policy)
+    aim_yaw(aimed, norm, 8, math.radians(6.0))
+    with torch.no_grad():
+        want = policy.get_distribution(normalized(turned)).distribution.mean
+        got = aimed.get_distribution(normalized(obs)).distribution.mean
+        before = policy.get_distribution(normalized(obs)).distribution.mean
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
+        torch.testing.assert_close(aimed.predict_values(normalized(obs)), policy.predict_values(normalized(turned)),
+                                   rtol=0, atol=1e-3)
+    assert (before - want).abs().max() > 0.01
+
+
 def test_aim_depth_makes_the_start_network_act_as_on_a_log_seen_that_much_lower():
     """`aim_depth_m`: the shifted actor and critic give, on an observation, what the demonstrator's
     give on the same observation with the log 6 cm lower (raw height down, tip height above it up,
