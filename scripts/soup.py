@@ -19,7 +19,7 @@ layers as `cranebench train --set aim_depth_m=D` shifts a start network (`aim_de
 it would on the log seen D metres lower, a deeper grasp. `--aim-yaw DEG` re-expresses them
 (`aim_yaw`) so that it acts as it would on the log seen turned DEG degrees about the vertical, as
 `orientation-noise` with that offset turns it: for a policy whose grasps tolerate more yaw error
-on one side than on the other.
+on one side than on the other. With an aim, one INGREDIENT is enough: OUT is that policy, aimed.
 """
 
 from __future__ import annotations
@@ -90,8 +90,9 @@ def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0, aim_yaw_d
         raise SoupError(f"--aim-depth must be a depth in metres within [-0.5, 0.5], got {aim_depth_m}")
     if not (math.isfinite(aim_yaw_deg) and abs(aim_yaw_deg) <= 45.0):
         raise SoupError(f"--aim-yaw must be an angle in degrees within [-45, 45], got {aim_yaw_deg}")
-    if len(ingredients) < 2:
-        raise SoupError(f"a soup needs at least 2 ingredients, got {len(ingredients)}")
+    if len(ingredients) < (1 if aim_depth_m or aim_yaw_deg else 2):
+        raise SoupError(f"a soup needs at least 2 ingredients (or 1 to aim with --aim-depth or --aim-yaw), "
+                        f"got {len(ingredients)}")
     for p in ingredients:
         if not (p / MODEL_FILE).exists() or not (p / NORM_FILE).exists():
             raise SoupError(f"{p} is not a policy folder: it needs {MODEL_FILE} and {NORM_FILE}")
@@ -137,8 +138,9 @@ def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0, aim_yaw_d
     meta = {
         "soup": True,
         "command": command,
-        "selected": f"the equal-weight average of {len(ingredients)} policies' weights, first layers re-expressed "
-                    f"for the observation statistics of {ingredients[0]}"
+        "selected": (f"the equal-weight average of {len(ingredients)} policies' weights, first layers re-expressed "
+                     f"for the observation statistics of {ingredients[0]}" if len(ingredients) > 1 else
+                     f"the weights of {ingredients[0]}")
                     + (f", then aimed {aim_depth_m * 100:g} cm deeper" if aim_depth_m else "")
                     + (f", then aimed at the log turned {aim_yaw_deg:g} deg" if aim_yaw_deg else ""),
         "aim_depth_m": aim_depth_m,

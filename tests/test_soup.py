@@ -153,3 +153,12 @@ def test_a_soup_aimed_in_yaw_is_the_soup_re_expressed_by_aim_yaw(tmp_path):
     assert meta["aim_yaw_deg"] == -4.0 and meta["command"].endswith("--aim-depth 0.08 --aim-yaw -4")
     with pytest.raises(soup.SoupError, match=r"within \[-45, 45\], got 90.0"):
         soup.soup(tmp_path / "bad", [a, b], aim_yaw_deg=90.0)
+    # One policy aimed is the policy re-expressed; one policy without an aim is no soup.
+    alone = soup.soup(tmp_path / "one", [a], aim_yaw_deg=-4.0)
+    single = PPO.load(a / "model.zip", device="cpu")
+    aim_yaw(single.policy, venv, 8, math.radians(-4.0))
+    for k, v in PPO.load(tmp_path / "one" / "model.zip", device="cpu").policy.state_dict().items():
+        torch.testing.assert_close(v, single.policy.state_dict()[k])
+    assert alone["selected"] == f"the weights of {a}, then aimed at the log turned -4 deg"
+    with pytest.raises(soup.SoupError, match="at least 2 ingredients .or 1 to aim"):
+        soup.soup(tmp_path / "bad", [a])
