@@ -107,16 +107,23 @@ class _CraneShaped(gym.Env):
         return np.zeros(240, np.float32), 0.0, True, False, {}
 
 
-def test_an_aimed_soup_is_the_soup_aimed_as_training_aims_a_start_network(tmp_path):
-    from cranebench.training import aim_deeper
-
-    soup = _soup_module()
-    rng = np.random.default_rng(3)
+def _two_crane_shaped(tmp_path: Path, seed: int):
+    """Two unrelated policies on the crane's observation shape under one normalization, and their
+    plain soup in tmp_path / "plain"."""
+    rng = np.random.default_rng(seed)
     venv = VecNormalize(DummyVecEnv([_CraneShaped]), norm_obs=True, norm_reward=False)
     venv.obs_rms.mean, venv.obs_rms.var = rng.normal(size=240), rng.uniform(0.5, 2.0, 240)
     a = _save(tmp_path / "a", PPO("MlpPolicy", venv, seed=1, device="cpu"), venv)
     b = _save(tmp_path / "b", PPO("MlpPolicy", venv, seed=2, device="cpu"), venv)
-    soup.soup(tmp_path / "plain", [a, b])
+    _soup_module().soup(tmp_path / "plain", [a, b])
+    return venv, a, b
+
+
+def test_an_aimed_soup_is_the_soup_aimed_as_training_aims_a_start_network(tmp_path):
+    from cranebench.training import aim_deeper
+
+    soup = _soup_module()
+    venv, a, b = _two_crane_shaped(tmp_path, 3)
     meta = soup.soup(tmp_path / "aimed", [a, b], aim_depth_m=0.08)
     plain = PPO.load(tmp_path / "plain" / "model.zip", device="cpu")
     aim_deeper(plain.policy, venv, 8, 0.08)
@@ -137,12 +144,7 @@ def test_a_soup_aimed_in_yaw_is_the_soup_re_expressed_by_aim_yaw(tmp_path):
     from cranebench.training import aim_deeper, aim_yaw
 
     soup = _soup_module()
-    rng = np.random.default_rng(4)
-    venv = VecNormalize(DummyVecEnv([_CraneShaped]), norm_obs=True, norm_reward=False)
-    venv.obs_rms.mean, venv.obs_rms.var = rng.normal(size=240), rng.uniform(0.5, 2.0, 240)
-    a = _save(tmp_path / "a", PPO("MlpPolicy", venv, seed=1, device="cpu"), venv)
-    b = _save(tmp_path / "b", PPO("MlpPolicy", venv, seed=2, device="cpu"), venv)
-    soup.soup(tmp_path / "plain", [a, b])
+    venv, a, b = _two_crane_shaped(tmp_path, 4)
     meta = soup.soup(tmp_path / "aimed", [a, b], aim_depth_m=0.08, aim_yaw_deg=-4.0)
     plain = PPO.load(tmp_path / "plain" / "model.zip", device="cpu")
     aim_deeper(plain.policy, venv, 8, 0.08)

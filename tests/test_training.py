@@ -307,6 +307,36 @@ def test_weights_init_can_restart_the_exploration_noise(tmp_path):
         TrainConfig(init="scripted", reset_log_std=True).validate()
 
 
+def _policy_and_norm(name: str):
+    """A shipped policy's network and its observation normalizer."""
+    from cranebench.policies import _load_sb3_policy
+
+    ref = resolve(name)
+    with open(ref.norm_path, "rb") as f:
+        return _load_sb3_policy(ref.model_path), pickle.load(f)
+
+
+def _assert_acts_as_on(aimed, policy, norm, obs, seen, atol: float) -> None:
+    """`aimed` on the raw observations `obs` gives the action means and values that `policy` gives on
+    `seen` (both normalized by `norm`, clipped as VecNormalize clips), and `seen` moves `policy`'s
+    actions, so the check can fail."""
+    import torch
+
+    rms = norm.obs_rms
+
+    def normalized(o):
+        return torch.as_tensor(np.clip((o - rms.mean) / np.sqrt(rms.var + norm.epsilon), -10, 10), dtype=torch.float32)
+
+    with torch.no_grad():
+        want = policy.get_distribution(normalized(seen)).distribution.mean
+        got = aimed.get_distribution(normalized(obs)).distribution.mean
+        before = policy.get_distribution(normalized(obs)).distribution.mean
+        torch.testing.assert_close(got, want, rtol=0, atol=atol)
+        torch.testing.assert_close(aimed.predict_values(normalized(obs)), policy.predict_values(normalized(seen)),
+                                   rtol=0, atol=10 * atol)
+    assert (before - want).abs().max() > 0.01
+
+
 def test_yaw_turn_is_what_orientation_noise_does_to_the_observation():
     """`yaw_turn(a)` applied to a nominal observation gives the observation of the same state under
     `orientation-noise` with offset a (log quaternion and derived yaw features of all 8 frames)."""
@@ -329,33 +359,16 @@ def test_aim_yaw_makes_a_network_act_as_on_a_log_seen_turned():
     import copy
     import math
 
-    import torch
-
-    from cranebench.policies import _load_sb3_policy
     from cranebench.training import aim_yaw, yaw_turn
 
-    ref = resolve("T-seed1")
-    policy = _load_sb3_policy(ref.model_path)
-    with open(ref.norm_path, "rb") as f:
-        norm = pickle.load(f)
-    rms = norm.obs_rms
+    policy, norm = _policy_and_norm("T-seed1")
     env = CraneGraspEnv()
     obs = np.array([env.reset(seed=s)[0] for s in range(16)], float)
     turned = obs @ yaw_turn(math.radians(6.0), 8).T
 
-    def normalized(o):
-        return torch.as_tensor(np.clip((o - rms.mean) / np.sqrt(rms.var + norm.epsilon), -10, 10), dtype=torch.float32)
-
     aimed = copy.deepcopy(policy)
     aim_yaw(aimed, norm, 8, math.radians(6.0))
-    with torch.no_grad():
-        want = policy.get_distribution(normalized(turned)).distribution.mean
-        got = aimed.get_distribution(normalized(obs)).distribution.mean
-        before = policy.get_distribution(normalized(obs)).distribution.mean
-        torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
-        torch.testing.assert_close(aimed.predict_values(normalized(obs)), policy.predict_values(normalized(turned)),
-                                   rtol=0, atol=1e-3)
-    assert (before - want).abs().max() > 0.01
+    _assert_acts_as_on(aimed, policy, norm, obs, turned, atol=1e-4)
 
 
 def test_aim_depth_makes_the_start_network_act_as_on_a_log_seen_that_much_lower():
@@ -364,16 +377,10 @@ def test_aim_depth_makes_the_start_network_act_as_on_a_log_seen_that_much_lower(
     in all 8 frames); the shift moves the actions, so the check can fail."""
     import copy
 
-    import torch
-
     from cranebench.observation import COLUMN_NAMES, FRAME_SIZE
-    from cranebench.policies import _load_sb3_policy
     from cranebench.training import aim_deeper
 
-    ref = resolve("AR-seed2")
-    policy = _load_sb3_policy(ref.model_path)
-    with open(ref.norm_path, "rb") as f:
-        norm = pickle.load(f)
+    policy, norm = _policy_and_norm("AR-seed2")
     rms = norm.obs_rms
     obs = rms.mean + np.sqrt(rms.var) * np.random.default_rng(0).standard_normal((64, rms.mean.size))
     lower = obs.copy()
@@ -381,19 +388,9 @@ def test_aim_depth_makes_the_start_network_act_as_on_a_log_seen_that_much_lower(
         lower[:, k * FRAME_SIZE + COLUMN_NAMES.index("log_z")] -= 0.06
         lower[:, k * FRAME_SIZE + COLUMN_NAMES.index("tip_dz")] += 0.06
 
-    def normalized(o):
-        return torch.as_tensor(np.clip((o - rms.mean) / np.sqrt(rms.var + norm.epsilon), -10, 10), dtype=torch.float32)
-
     deeper = copy.deepcopy(policy)
     aim_deeper(deeper, norm, 8, 0.06)
-    with torch.no_grad():
-        want = policy.get_distribution(normalized(lower)).distribution.mean
-        got = deeper.get_distribution(normalized(obs)).distribution.mean
-        before = policy.get_distribution(normalized(obs)).distribution.mean
-        torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
-        torch.testing.assert_close(deeper.predict_values(normalized(obs)), policy.predict_values(normalized(lower)),
-                                   rtol=0, atol=1e-4)
-    assert (before - want).abs().max() > 0.01
+    _assert_acts_as_on(deeper, policy, norm, obs, lower, atol=1e-5)
     with pytest.raises(ValueError, match="aim_depth_m shifts the start network of init=weights, got init=scripted"):
         TrainConfig(init="scripted", aim_depth_m=0.06).validate()
     with pytest.raises(ValueError, match=r"aim_depth_m must be a depth in metres within \[-0.5, 0.5\], got 2.0"):
