@@ -746,6 +746,11 @@ def _load_weights(config: TrainConfig, model, venv, run_dir: Path) -> None:
                                       "aim_depth_m": config.aim_depth_m})
 
 
+def _first_layers(policy) -> tuple:
+    """The layers of `policy`'s actor and critic that read the normalized observation."""
+    return policy.mlp_extractor.policy_net[0], policy.mlp_extractor.value_net[0]
+
+
 def aim_deeper(policy, venv, n_stack: int, depth_m: float) -> None:
     """Shift the first layer of `policy`'s actor and critic so that, on observations normalized by
     `venv`'s statistics, they act as before on the same observation with the log `depth_m` lower:
@@ -761,8 +766,7 @@ def aim_deeper(policy, venv, n_stack: int, depth_m: float) -> None:
         raw[k * FRAME_SIZE + COLUMN_NAMES.index("tip_dz")] = depth_m
     shift = torch.as_tensor(raw / np.sqrt(venv.obs_rms.var + venv.epsilon), dtype=torch.float32)
     with torch.no_grad():
-        for net in (policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net):
-            first = net[0]
+        for first in _first_layers(policy):
             first.bias += first.weight @ shift
 
 
@@ -799,8 +803,7 @@ def aim_yaw(policy, venv, n_stack: int, yaw_rad: float) -> None:
     scaled = torch.as_tensor(turn * s[None, :] / s[:, None])  # S^-1 T S
     offset = torch.as_tensor((turn @ venv.obs_rms.mean - venv.obs_rms.mean) / s)  # S^-1 (T - I) m
     with torch.no_grad():
-        for net in (policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net):
-            first = net[0]
+        for first in _first_layers(policy):
             w = first.weight.double()
             first.bias += (w @ offset).to(first.bias.dtype)
             first.weight.copy_((w @ scaled).to(first.weight.dtype))
