@@ -318,14 +318,12 @@ def _policy_and_norm(name: str):
 
 def _assert_acts_as_on(aimed, policy, norm, obs, seen, atol: float) -> None:
     """`aimed` on the raw observations `obs` gives the action means and values that `policy` gives on
-    `seen` (both normalized by `norm`, clipped as VecNormalize clips), and `seen` moves `policy`'s
-    actions, so the check can fail."""
+    `seen` (both normalized by `norm`'s `normalize_obs`), and `seen` moves `policy`'s actions, so the
+    check can fail."""
     import torch
 
-    rms = norm.obs_rms
-
     def normalized(o):
-        return torch.as_tensor(np.clip((o - rms.mean) / np.sqrt(rms.var + norm.epsilon), -10, 10), dtype=torch.float32)
+        return torch.as_tensor(norm.normalize_obs(o), dtype=torch.float32)
 
     with torch.no_grad():
         want = policy.get_distribution(normalized(seen)).distribution.mean
