@@ -13,6 +13,9 @@
 | `eval_log.csv` | deterministic full-task evaluation at each checkpoint | training (`eval_episodes`) |
 | `demonstrations.json` | the demonstrations of a demonstration-initialized run | training (`init=scripted`) |
 | `best/` | the checkpoint with the best evaluation so far | training (`eval_episodes`) |
+| `average/` | the mean of the weights after every update from `average_from` of the run on | training (`average_from`) |
+| `average.pt` | that mean's running sum, restored by a resume | training (`average_from`) |
+| `average_eval_log.csv` | the checkpoint evaluation of `average/`, as `eval_log.csv`'s | training (`average_from`) |
 """
 
 from __future__ import annotations
@@ -32,3 +35,6 @@ EVAL_FILE = "eval_log.csv"
 SB3_LOG_FILE = "sb3_log.csv"  # SB3's logger: PPO's losses, KL, entropy, explained variance, clip fraction
 DEMO_FILE = "demonstrations.json"
 BEST_DIR = "best"
+AVERAGE_DIR = "average"  # `cranebench.averaging`: the weights averaged over the tail of the run
+AVERAGE_FILE = "average.pt"
+AVERAGE_EVAL_FILE = "average_eval_log.csv"  # the checkpoint evaluation of `average/`

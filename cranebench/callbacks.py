@@ -232,11 +232,30 @@ class UpdateThreadsCallback(BaseCallback):
         torch.set_num_threads(1)
 
 
+class AverageCallback(BaseCallback):
+    """Add the weights after each PPO update to a `cranebench.averaging.WeightAverage` (at the start
+    of the next rollout, and the last update's at the end of training, which `train` adds)."""
+
+    def __init__(self, average):
+        super().__init__()
+        self.average = average
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        venv = self.model.get_env()
+        self.average.add(self.model.policy.state_dict(), venv.obs_rms, venv.epsilon, self.num_timesteps,
+                         self.model._n_updates)
+
+
 def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, name: str, total_steps: int,
                        advance_success: float, window: int, checkpoint_every: int, save: Callable[[Any, Path, dict], None],
                        evaluate: Callable[[Any, Any], bool] | None = None,
-                       warmup_rollouts: int = 0, steps_per_rollout: int = 0, update_threads: int = 1) -> CallbackList:
-    callbacks = [EpisodeStatsCallback(progress), CurriculumCallback(progress, advance_success, window),
+                       warmup_rollouts: int = 0, steps_per_rollout: int = 0, update_threads: int = 1,
+                       average=None) -> CallbackList:
+    callbacks = [*([AverageCallback(average)] if average is not None else []),
+                 EpisodeStatsCallback(progress), CurriculumCallback(progress, advance_success, window),
                  CheckpointCallback(progress, run_dir, checkpoint_every, save, evaluate),
                  LogCallback(progress, log_path, name, total_steps)]
     if update_threads > 1:

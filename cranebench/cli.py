@@ -87,6 +87,7 @@ def train(
 
     from cranebench.training import (
         EXECUTION_SETTINGS,
+        OUTPUT_SETTINGS,
         RunFinished,
         TrainConfig,
         config_with_overrides,
@@ -114,12 +115,12 @@ def train(
             config = dataclasses.replace(saved, steps=steps if steps is not None else saved.steps,
                                          **{k: v for k, v in changed.items() if v is not None})
             config = config_with_overrides(config, config_file, set_ or [])
-            fixed = [f.name for f in dataclasses.fields(config) if f.name not in (*EXECUTION_SETTINGS, "steps")
+            fixed = [f.name for f in dataclasses.fields(config) if f.name not in (*EXECUTION_SETTINGS, *OUTPUT_SETTINGS, "steps")
                      and getattr(config, f.name) != getattr(saved, f.name)]
             if fixed or envs is not None or energy or seed:
                 what = ", ".join(fixed or ["--envs" if envs is not None else "--energy" if energy else "--seed"])
                 raise ValueError(f"--resume continues a run with the settings it was started with; it cannot change "
-                                 f"{what} (a resume may change {', '.join(EXECUTION_SETTINGS)} and --steps)")
+                                 f"{what} (a resume may change {', '.join((*EXECUTION_SETTINGS, *OUTPUT_SETTINGS))} and --steps)")
         else:
             given = {"steps": steps, "n_envs": envs, "vec_env": vec_env, "workers": workers}
             config = TrainConfig(name=run_name, energy=energy, seed=seed,

@@ -16,6 +16,9 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from cranebench.artifacts import (
+    AVERAGE_DIR,
+    AVERAGE_EVAL_FILE,
+    AVERAGE_FILE,
     BEST_DIR,
     CONFIG_FILE,
     DEMO_FILE,
@@ -42,6 +45,7 @@ if TYPE_CHECKING:
     from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
+    from cranebench.averaging import WeightAverage
     from cranebench.callbacks import RunProgress
     from cranebench.env import CraneGraspEnv
 
@@ -161,6 +165,11 @@ class TrainConfig:
     # the best checkpoint so far is kept in `best/`. 0 episodes: off.
     eval_episodes: int = 20
     checkpoint_every: int = 1_000_000
+    # Stochastic weight averaging (`cranebench.averaging`; Izmailov et al. 2018, not in the paper):
+    # from this fraction of `steps` on, the weights after every update are averaged with equal
+    # weights into `average/` (evaluated at each checkpoint as the run's own weights are, in
+    # average_eval_log.csv). It changes no update: the run trains as without it. 1: off.
+    average_from: float = 1.0
     # How a run executes (EXECUTION_SETTINGS: how fast, not what is trained; a resume may change
     # them). The vec env: "inline" (the envs packed into `workers` slices, the training process
     # stepping the last itself and a worker process each of the others, arrays through shared
@@ -212,6 +221,8 @@ class TrainConfig:
              f"demo_profile must be one of {', '.join(PROFILES)}, got {self.demo_profile!r}"),
             (self.demo_episodes > 0, f"demo_episodes must be positive, got {self.demo_episodes}"),
             (self.eval_episodes >= 0, f"eval_episodes must not be negative, got {self.eval_episodes}"),
+            (0 <= self.average_from <= 1,
+             f"average_from must be a fraction of the run's steps in [0, 1] (1: off), got {self.average_from}"),
             (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
             (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
             (self.failure_penalty >= 0, f"failure_penalty must not be negative, got {self.failure_penalty}"),
@@ -356,24 +367,34 @@ def make_vec_env(config: TrainConfig, lesson: int) -> VecEnv:
     return VecMonitor(venv)
 
 
-def run_callbacks(config: TrainConfig, run_dir: Path, state: dict) -> tuple[CallbackList, RunProgress]:
-    """The run's callbacks (`cranebench.callbacks`) over one `RunProgress` restored from `state`."""
+def run_callbacks(config: TrainConfig, run_dir: Path, state: dict,
+                  average: WeightAverage | None = None) -> tuple[CallbackList, RunProgress]:
+    """The run's callbacks (`cranebench.callbacks`) over one `RunProgress` restored from `state`;
+    with `average`, the weights after each update are added to it and it is saved (and evaluated)
+    with every checkpoint."""
     from cranebench.callbacks import RunProgress, training_callbacks
 
     progress = RunProgress(state)
     eval_env = []
 
-    def evaluate(model, venv) -> bool:
-        """Deterministic episodes on the full task; whether they beat every earlier checkpoint."""
+    def log_eval(model, venv, path: Path) -> dict:
         if not eval_env:
             from cranebench.env import CraneGraspEnv
 
             eval_env.append(CraneGraspEnv(**{**config.env_kwargs(), "log_length_m": 3.0, "lesson_mix": 0.0}))
         result = evaluate_deterministic(model, venv, eval_env[0], config.eval_episodes)
-        with open(run_dir / EVAL_FILE, "a", newline="") as f:
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            if new:
+                csv.writer(f).writerow(EVAL_COLUMNS)
             csv.writer(f).writerow([int(model.num_timesteps), f"{time.time() - progress.wall0:.1f}",
                                     result["episodes"], f"{result['success_rate']:.4f}",
                                     f"{result['mean_cycle_time_s']:.3f}", f"{result['mean_energy_J']:.1f}"])
+        return result
+
+    def evaluate(model, venv) -> bool:
+        """Deterministic episodes on the full task; whether they beat every earlier checkpoint."""
+        result = log_eval(model, venv, run_dir / EVAL_FILE)
         key = (result["success_rate"], -(result["mean_energy_J"] if config.energy else result["mean_cycle_time_s"]))
         best = state.get("best_eval")
         if best is None or key > tuple(best["key"]):
@@ -381,13 +402,20 @@ def run_callbacks(config: TrainConfig, run_dir: Path, state: dict) -> tuple[Call
             return True
         return False
 
+    save = save_checkpoint
+    if average is not None:
+        def save(model, run_dir: Path, state: dict) -> None:
+            save_checkpoint(model, run_dir, state)
+            save_average(model, run_dir, state, average,
+                         (lambda m, v: log_eval(m, v, run_dir / AVERAGE_EVAL_FILE)) if config.eval_episodes else None)
+
     callbacks = training_callbacks(
         progress, run_dir=run_dir, log_path=run_dir / LOG_FILE, name=config.name, total_steps=config.steps,
         advance_success=config.advance_success, window=config.advance_window,
-        checkpoint_every=config.checkpoint_every, save=save_checkpoint,
+        checkpoint_every=config.checkpoint_every, save=save,
         evaluate=evaluate if config.eval_episodes else None,
         warmup_rollouts=config.value_warmup_rollouts, steps_per_rollout=config.n_steps * config.n_envs,
-        update_threads=config.update_threads)
+        update_threads=config.update_threads, average=average)
     return callbacks, progress
 
 
@@ -445,6 +473,33 @@ def save_checkpoint(model: PPO, run_dir: Path, state: dict) -> None:
     with atomic_path(run_dir / NORM_FILE) as tmp:
         model.get_env().save(tmp)
     _write_json(run_dir / STATE_FILE, state)
+
+
+def save_average(model: PPO, run_dir: Path, state: dict, average: WeightAverage, evaluate=None) -> None:
+    """Write `average`'s running sum (`average.pt`) and, once it holds weights, the averaged policy
+    as a policy folder in `average/` (its model, the run's current observation statistics, and the
+    counters with what was averaged); `evaluate(model, venv)` then runs on the averaged weights.
+    The model's own weights are restored before this returns."""
+    average.save(run_dir / AVERAGE_FILE)
+    if not average.count:
+        return
+    venv = model.get_env()
+    own = {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+    model.policy.load_state_dict(average.state_for(venv.obs_rms, venv.epsilon, own))
+    try:
+        out = run_dir / AVERAGE_DIR
+        out.mkdir(exist_ok=True)
+        with atomic_path(out / MODEL_FILE) as tmp:
+            model.save(tmp)
+        with atomic_path(out / NORM_FILE) as tmp:
+            venv.save(tmp)
+        _write_json(out / STATE_FILE, {**state, "averaged": {
+            "updates": average.count, "from_step": average.start_step, "first_step": average.first_step,
+            "last_step": average.last_step}})
+        if evaluate is not None:
+            evaluate(model, venv)
+    finally:
+        model.policy.load_state_dict(own)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -515,6 +570,9 @@ def check_resumable(run_dir: Path, steps: int) -> None:
 # The settings that decide how a run executes, not what it trains: a resume may change them.
 VEC_ENVS = ("batched", "shared", "inline", "subproc", "dummy")  # TrainConfig.vec_env
 EXECUTION_SETTINGS = ("vec_env", "workers", "update_threads", "device", "tensorboard")
+# Settings that choose what a run writes beside its training, not what it trains: a resume may
+# change them too (`average_from`: a run resumed past its new start averages from the resume on).
+OUTPUT_SETTINGS = ("average_from",)
 # Options of `cranebench train` that set a field; every other field is set with --set FIELD=VALUE.
 _TRAIN_OPTIONS = {"name": "--name", "seed": "--seed", "steps": "--steps", "n_envs": "--envs",
                   "vec_env": "--vec-env", "workers": "--workers"}
@@ -617,7 +675,8 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
         command = old.get("command", command)
         saved = saved_config(run_dir)
         config = dataclasses.replace(saved, steps=config.steps, tensorboard=config.tensorboard or saved.tensorboard,
-                                     **{k: getattr(config, k) for k in EXECUTION_SETTINGS if k != "tensorboard"})
+                                     **{k: getattr(config, k) for k in (*EXECUTION_SETTINGS, *OUTPUT_SETTINGS)
+                                        if k != "tensorboard"})
         state = json.loads((run_dir / STATE_FILE).read_text())
     else:
         if (run_dir / MODEL_FILE).exists():
@@ -663,7 +722,12 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
             _load_weights(config, model, venv, run_dir)
     lean_rollout_forward(model.policy)
     model.set_logger(sb3_logger(config, run_dir))
-    callback, progress = run_callbacks(config, run_dir, state)
+    average = None
+    if config.average_from < 1:
+        from cranebench.averaging import WeightAverage
+
+        average = WeightAverage.load(run_dir / AVERAGE_FILE, math.ceil(config.average_from * config.steps))
+    callback, progress = run_callbacks(config, run_dir, state, average)
     interrupted = False
 
     def _stop(signum, frame):
@@ -685,6 +749,9 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
             model.logger.dump(model.num_timesteps)
         model.logger.close()
         save_checkpoint(model, run_dir, final)
+        if average is not None:
+            average.add(model.policy.state_dict(), venv.obs_rms, venv.epsilon, model.num_timesteps, model._n_updates)
+            save_average(model, run_dir, final, average)
         _write_json(run_dir / META_FILE, {
             "steps": final["steps"], "wall_time_s": final["wall_time_s"], "episodes": final["episodes"],
             "final_lesson": final["lesson"], "n_lessons": final["n_lessons"],

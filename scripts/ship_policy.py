@@ -1,6 +1,6 @@
 """Maintainers' step: ship a finished training run as a policy folder.
 
-    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies] [--unfinished] [--last]
+    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies] [--unfinished] [--last | --average]
 
 Copies the run's best checkpoint (`best/`: the highest deterministic success over the checkpoint
 evaluation's episodes, ties broken by the shorter cycle, or by the lower energy for an energy run)
@@ -11,6 +11,7 @@ as it is, so `cranebench train --resume --name NAME --policies-dir checkpoints` 
 its steps it had trained, and that the run goes on). `--last` ships the run's last weights instead
 of its best checkpoint: for a run that trained its whole budget, the policy its command makes (the
 best checkpoint is chosen by a small evaluation, e.g. 20 episodes, which cannot tell 85% from 95%).
+`--average` ships the weights the run averaged over its tail (`average/`, `--set average_from=F`).
 No `cranebench` command writes `policies/`; this script is how a policy gets there.
 """
 
@@ -22,6 +23,8 @@ import shutil
 from pathlib import Path
 
 from cranebench.artifacts import (
+    AVERAGE_DIR,
+    AVERAGE_EVAL_FILE,
     BEST_DIR,
     CONFIG_FILE,
     DEMO_FILE,
@@ -34,11 +37,11 @@ from cranebench.artifacts import (
     STATE_FILE,
 )
 
-LOGS = (CONFIG_FILE, DEMO_FILE, EVAL_FILE, SB3_LOG_FILE, LOG_FILE)
+LOGS = (CONFIG_FILE, DEMO_FILE, EVAL_FILE, AVERAGE_EVAL_FILE, SB3_LOG_FILE, LOG_FILE)
 WEIGHTS = (MODEL_FILE, NORM_FILE, STATE_FILE)
 
 
-def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool = False) -> dict:
+def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool = False, average: bool = False) -> dict:
     run, dst = runs / name, to / name
     meta = json.loads((run / META_FILE).read_text())
     if not meta.get("finished") and not unfinished:
@@ -50,6 +53,8 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
         meta.update({"steps": state["steps"], "episodes": state["episodes"], "wall_time_s": state["wall_time_s"],
                      "final_lesson": state["lesson"]})
     chosen = state["best_eval"]
+    if average and not (run / AVERAGE_DIR / MODEL_FILE).exists():
+        raise SystemExit(f"{run} averaged no weights (no {AVERAGE_DIR}/); it was trained without --set average_from")
     if dst.exists():
         shutil.rmtree(dst)
     dst.mkdir(parents=True)
@@ -57,13 +62,21 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
         if (run / f).exists():
             shutil.copy2(run / f, dst / f)
     for f in WEIGHTS:
-        shutil.copy2(run / f if last else run / BEST_DIR / f, dst / f)
+        shutil.copy2(run / f if last else run / (AVERAGE_DIR if average else BEST_DIR) / f, dst / f)
     tie = "lower energy" if meta.get("energy") else "shorter cycle time"
     so_far = "" if meta.get("finished") else (f" trained so far (the run, of {planned:,} steps, was stopped there "
                                                 f"and goes on in {run})")
     best = (f"the run's best checkpoint (best/): highest deterministic success over the checkpoint "
             f"evaluation's {chosen.get('episodes', '?')} episodes, ties broken by {tie}")
-    if last:
+    if average:
+        averaged = json.loads((run / AVERAGE_DIR / STATE_FILE).read_text())["averaged"]
+        meta.update({"run_steps": meta["steps"], "planned_steps": planned, "checkpoint": "average",
+                     "averaged": averaged,
+                     "selected": (f"the mean of the run's weights after each of its {averaged['updates']:,} updates "
+                                  f"from {averaged['first_step']:,} to {averaged['last_step']:,} steps "
+                                  f"(average/){so_far}; not {best}, which chose {chosen['steps']:,} steps"),
+                     "selected_eval": {}})
+    elif last:
         meta.update({"run_steps": meta["steps"], "planned_steps": planned, "checkpoint": "last",
                      "selected": (f"the run's last weights, at {meta['steps']:,} steps{so_far}; not {best}, "
                                   f"which chose {chosen['steps']:,} steps"),
@@ -84,9 +97,11 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, default=Path("checkpoints"))
     parser.add_argument("--to", type=Path, default=Path("policies"))
     parser.add_argument("--unfinished", action="store_true", help="ship a stopped run's best checkpoint so far")
-    parser.add_argument("--last", action="store_true", help="ship the run's last weights, not its best checkpoint")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--last", action="store_true", help="ship the run's last weights, not its best checkpoint")
+    which.add_argument("--average", action="store_true", help="ship the weights averaged over the run's tail (average/)")
     args = parser.parse_args()
-    meta = ship(args.name, args.runs, args.to, args.unfinished, args.last)
+    meta = ship(args.name, args.runs, args.to, args.unfinished, args.last, args.average)
     print(f"{args.to / args.name}: {meta['selected']}")
 
 

@@ -34,10 +34,10 @@ import shutil
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from cranebench.artifacts import BEST_DIR, CONFIG_FILE, META_FILE, MODEL_FILE, NORM_FILE, STATE_FILE
+from cranebench.averaging import first_layers, re_express  # noqa: F401 (re_express: tests/test_soup.py)
 
 
 class SoupError(ValueError):
@@ -59,25 +59,6 @@ def _steps(folder: Path) -> int | None:
     """The agent steps at which a run's weights (or its best checkpoint, `best/`) were saved."""
     state = folder / STATE_FILE
     return json.loads(state.read_text()).get("steps") if state.exists() else None
-
-
-def first_layers(state: dict) -> list[str]:
-    """The weights that read the normalized observation: layer 0 of each of SB3's MLP extractor nets."""
-    return [k for k in state if k.startswith("mlp_extractor.") and k.endswith("_net.0.weight")]
-
-
-def re_express(state: dict, stats, target, epsilon: float) -> dict:
-    """`state`'s parameters (float64) computing the same function of the raw observation when its
-    inputs are normalized with `target`'s mean and variance instead of `stats`'s."""
-    s_i, s_0 = np.sqrt(stats.var + epsilon), np.sqrt(target.var + epsilon)
-    scale = torch.from_numpy(s_0 / s_i)
-    shift = torch.from_numpy((target.mean - stats.mean) / s_i)
-    out = {k: v.detach().double().clone() for k, v in state.items()}
-    for w in first_layers(state):
-        b = w[: -len("weight")] + "bias"
-        out[b] = out[b] + out[w] @ shift  # uses the ingredient's own W
-        out[w] = out[w] * scale[None, :]
-    return out
 
 
 def soup(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0, aim_yaw_deg: float = 0.0) -> dict:

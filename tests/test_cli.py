@@ -159,6 +159,11 @@ def test_a_resume_never_writes_a_shipped_policy_and_a_finished_run_says_so(tmp_p
          "it cannot change --envs"),
         (["train", "--resume", "--name", "A", "--vec-env", "dummy", "--set", "update_threads=1", "--steps", "100",
           "--policies-dir", str(tmp_path / "user")], 0, "is a run of 256 steps, at or beyond the 100 asked"),
+        # Weight averaging changes what a run writes, not what it trains: a resume may turn it on.
+        (["train", "--resume", "--name", "A", "--set", "average_from=0.75", "--steps", "100",
+          "--policies-dir", str(tmp_path / "user")], 0, "is a run of 256 steps, at or beyond the 100 asked"),
+        (["train", "--resume", "--name", "A", "--set", "average_from=2", "--steps", "512",
+          "--policies-dir", str(tmp_path / "user")], 2, "average_from must be a fraction of the run's steps in [0, 1]"),
     ):
         result = runner.invoke(app, args)
         text = " ".join(result.output.split())

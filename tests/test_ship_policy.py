@@ -55,3 +55,24 @@ def test_last_ships_the_runs_final_weights_and_names_the_best_it_passed_over(tmp
     assert meta["selected"].startswith("the run's last weights, at 6,000,000 steps; not the run's best checkpoint")
     assert "which chose 4,000,000 steps" in meta["selected"] and meta["selected_eval"] == {}
     assert meta["checkpoint"] == "last"
+
+
+def test_average_ships_the_weights_averaged_over_the_tail_and_says_over_which_updates(tmp_path):
+    ship = _ship_module().ship
+    run = _run(tmp_path / "runs", finished=True)
+    (run / "metadata.json").write_text(json.dumps({"steps": 6_000_000, "finished": True, "energy": False}))
+    with pytest.raises(SystemExit, match="averaged no weights .* without --set average_from"):
+        ship("T-seed1", tmp_path / "runs", tmp_path / "policies", average=True)
+    (run / "average").mkdir()
+    for f in ("model.zip", "vecnormalize.pkl"):
+        (run / "average" / f).write_bytes(b"average")
+    averaged = {"updates": 549, "from_step": 4_500_000, "first_step": 4_505_600, "last_step": 6_000_000}
+    (run / "average" / "checkpoint.json").write_text(json.dumps({"steps": 6_000_000, "averaged": averaged}))
+    (run / "average_eval_log.csv").write_text("steps\n5000000\n")
+    meta = ship("T-seed1", tmp_path / "runs", tmp_path / "policies", average=True)
+    dst = tmp_path / "policies" / "T-seed1"
+    assert (dst / "model.zip").read_bytes() == b"average" and (dst / "vecnormalize.pkl").read_bytes() == b"average"
+    assert (dst / "average_eval_log.csv").exists()
+    assert meta["checkpoint"] == "average" and meta["averaged"] == averaged
+    assert meta["selected"].startswith("the mean of the run's weights after each of its 549 updates from 4,505,600 "
+                                       "to 6,000,000 steps (average/); not the run's best checkpoint")
