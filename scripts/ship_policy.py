@@ -61,8 +61,9 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
     for f in LOGS:
         if (run / f).exists():
             shutil.copy2(run / f, dst / f)
+    weights = run if last else run / (AVERAGE_DIR if average else BEST_DIR)
     for f in WEIGHTS:
-        shutil.copy2(run / f if last else run / (AVERAGE_DIR if average else BEST_DIR) / f, dst / f)
+        shutil.copy2(weights / f, dst / f)
     tie = "lower energy" if meta.get("energy") else "shorter cycle time"
     so_far = "" if meta.get("finished") else (f" trained so far (the run, of {planned:,} steps, was stopped there "
                                                 f"and goes on in {run})")

@@ -37,7 +37,7 @@ from pathlib import Path
 import torch
 
 from cranebench.artifacts import BEST_DIR, CONFIG_FILE, META_FILE, MODEL_FILE, NORM_FILE, STATE_FILE
-from cranebench.averaging import first_layers, re_express  # noqa: F401 (re_express: tests/test_soup.py)
+from cranebench.averaging import first_layers, re_express
 
 
 class SoupError(ValueError):

@@ -13,6 +13,8 @@ from conftest import load_script
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+from cranebench.averaging import re_express
+
 
 def _soup_module():
     return load_script("soup")
@@ -47,7 +49,7 @@ def test_a_soup_of_one_policy_under_two_normalizations_is_that_policy(tmp_path):
     a = _save(tmp_path / "a", model, venv1)
     # The same function of the raw observation, written for other statistics.
     venv2 = _venv([-0.1, 0.4, -2.0], [1.5, 0.3, 9.0])
-    expressed = soup.re_express(model.policy.state_dict(), venv1.obs_rms, venv2.obs_rms, venv1.epsilon)
+    expressed = re_express(model.policy.state_dict(), venv1.obs_rms, venv2.obs_rms, venv1.epsilon)
     model.policy.load_state_dict({k: v.float() for k, v in expressed.items()})
     b = _save(tmp_path / "b", model, venv2)
 
