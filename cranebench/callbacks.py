@@ -36,6 +36,7 @@ class RunProgress:
         self.reasons = deque(maxlen=100)
         self.returns = deque(maxlen=100)
         self.energies = deque(maxlen=100)
+        self.anneal_std0 = state.get("anneal_std0")  # each action dimension's std where annealing began
 
     def rate_of(self, reason: str) -> float:
         return float(np.mean([r == reason for r in self.reasons])) if self.reasons else 0.0
@@ -49,6 +50,7 @@ class RunProgress:
             "mean_return": float(np.mean(self.returns)) if self.returns else 0.0,
             "mean_energy_J": float(np.mean(self.energies)) if self.energies else 0.0,
             **({"best_eval": self.saved["best_eval"]} if "best_eval" in self.saved else {}),
+            **({"anneal_std0": self.anneal_std0} if self.anneal_std0 is not None else {}),
         }
 
 
@@ -249,12 +251,47 @@ class AverageCallback(BaseCallback):
                          self.model._n_updates)
 
 
+class StdAnnealCallback(BaseCallback):
+    """Cap the Gaussian policy's std before every rollout from step `start` on: the cap falls
+    log-linearly from each action dimension's std at `start` (kept in the run's progress, so a
+    resume continues the same schedule) to `final` at the middle of `start`..`total`, and holds
+    `final` after. A std already below its cap is left alone; the update may move it, the next
+    rollout caps it again (so every rollout samples at most the cap)."""
+
+    def __init__(self, progress: RunProgress, start: int, total: int, final: float):
+        super().__init__()
+        self.progress, self.start, self.final = progress, start, final
+        self.span = max(1, (total - start) // 2)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def log_cap(self, steps: int) -> np.ndarray:
+        s0 = np.log(np.asarray(self.progress.anneal_std0, dtype=float))
+        p = min(1.0, max(0.0, (steps - self.start) / self.span))
+        return np.minimum(s0, s0 + (np.log(self.final) - s0) * p)
+
+    def _on_rollout_start(self) -> None:
+        import torch
+
+        if self.num_timesteps < self.start:
+            return
+        log_std = self.model.policy.log_std
+        if self.progress.anneal_std0 is None:
+            self.progress.anneal_std0 = [float(x) for x in log_std.detach().exp().cpu()]
+        with torch.no_grad():
+            cap = torch.as_tensor(self.log_cap(self.num_timesteps), dtype=log_std.dtype, device=log_std.device)
+            log_std.copy_(torch.minimum(log_std, cap))
+
+
 def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, name: str, total_steps: int,
                        advance_success: float, window: int, checkpoint_every: int, save: Callable[[Any, Path, dict], None],
                        evaluate: Callable[[Any, Any], bool] | None = None,
                        warmup_rollouts: int = 0, steps_per_rollout: int = 0, update_threads: int = 1,
-                       average=None) -> CallbackList:
+                       average=None, std_anneal: tuple[int, float] | None = None) -> CallbackList:
+    """The run's callbacks; `std_anneal` = (start step, final std) adds a `StdAnnealCallback`."""
     callbacks = [*([AverageCallback(average)] if average is not None else []),
+                 *([StdAnnealCallback(progress, std_anneal[0], total_steps, std_anneal[1])] if std_anneal else []),
                  EpisodeStatsCallback(progress), CurriculumCallback(progress, advance_success, window),
                  CheckpointCallback(progress, run_dir, checkpoint_every, save, evaluate),
                  LogCallback(progress, log_path, name, total_steps)]

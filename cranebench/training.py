@@ -170,6 +170,14 @@ class TrainConfig:
     # weights into `average/` (evaluated at each checkpoint as the run's own weights are, in
     # average_eval_log.csv). It changes no update: the run trains as without it. 1: off.
     average_from: float = 1.0
+    # Exploration annealed in the tail (not in the paper): from this fraction of `steps` on, the
+    # Gaussian's std is capped before every rollout, the cap falling log-linearly from each action
+    # dimension's std at that step to `std_final` over half the remaining steps, then held there to
+    # the end. Evaluated policies act with the mean; the runs of the default recipe ended at std
+    # 0.14, where sampled actions grasped 97% and the mean 83% (T-seed4, reports/training-ablation/).
+    # 1: off. A resume may set or change both while neither the old nor the new start is reached.
+    std_anneal_from: float = 1.0
+    std_final: float = 0.03
     # How a run executes (EXECUTION_SETTINGS: how fast, not what is trained; a resume may change
     # them). The vec env: "inline" (the envs packed into `workers` slices, the training process
     # stepping the last itself and a worker process each of the others, arrays through shared
@@ -223,6 +231,12 @@ class TrainConfig:
             (self.eval_episodes >= 0, f"eval_episodes must not be negative, got {self.eval_episodes}"),
             (0 <= self.average_from <= 1,
              f"average_from must be a fraction of the run's steps in [0, 1] (1: off), got {self.average_from}"),
+            (0 <= self.std_anneal_from <= 1,
+             f"std_anneal_from must be a fraction of the run's steps in [0, 1] (1: off), got {self.std_anneal_from}"),
+            (math.isfinite(self.std_final) and self.std_final > 0,
+             f"std_final must be a positive standard deviation, got {self.std_final}"),
+            (self.std_anneal_from == 1 or not self.use_sde,
+             "std_anneal_from anneals the plain Gaussian's std; gSDE (use_sde=true) has no such std to cap"),
             (self.grasp_shaping >= 0, f"grasp_shaping must not be negative, got {self.grasp_shaping}"),
             (self.miss_shaping >= 0, f"miss_shaping must not be negative, got {self.miss_shaping}"),
             (self.failure_penalty >= 0, f"failure_penalty must not be negative, got {self.failure_penalty}"),
@@ -415,7 +429,8 @@ def run_callbacks(config: TrainConfig, run_dir: Path, state: dict,
         checkpoint_every=config.checkpoint_every, save=save,
         evaluate=evaluate if config.eval_episodes else None,
         warmup_rollouts=config.value_warmup_rollouts, steps_per_rollout=config.n_steps * config.n_envs,
-        update_threads=config.update_threads, average=average)
+        update_threads=config.update_threads, average=average,
+        std_anneal=(tail_start(config), config.std_final) if config.std_anneal_from < 1 else None)
     return callbacks, progress
 
 
@@ -573,6 +588,22 @@ EXECUTION_SETTINGS = ("vec_env", "workers", "update_threads", "device", "tensorb
 # Settings that choose what a run writes beside its training, not what it trains: a resume may
 # change them too (`average_from`: a run resumed past its new start averages from the resume on).
 OUTPUT_SETTINGS = ("average_from",)
+# Settings that change only the updates after a step of the run (`tail_start`): a resume may change
+# them while the run is before both the old and the new start, since until then they have not acted.
+TAIL_SETTINGS = ("std_anneal_from", "std_final")
+
+
+def tail_start(config: TrainConfig) -> int:
+    """The first step at which `config`'s TAIL_SETTINGS act (past `config.steps`: never)."""
+    return math.ceil(config.std_anneal_from * config.steps) if config.std_anneal_from < 1 else config.steps + 1
+
+
+def tail_changes(saved: TrainConfig, config: TrainConfig, done: int) -> list[str]:
+    """The TAIL_SETTINGS that `config` changes from `saved` although a run at step `done` is past
+    the start of either (so those changes a resume refuses), both measured on `config.steps`."""
+    changed = [k for k in TAIL_SETTINGS if getattr(saved, k) != getattr(config, k)]
+    acted = done >= min(tail_start(dataclasses.replace(saved, steps=config.steps)), tail_start(config))
+    return changed if acted else []
 # Options of `cranebench train` that set a field; every other field is set with --set FIELD=VALUE.
 _TRAIN_OPTIONS = {"name": "--name", "seed": "--seed", "steps": "--steps", "n_envs": "--envs",
                   "vec_env": "--vec-env", "workers": "--workers"}
@@ -674,10 +705,14 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
         commands = [*old.get("commands", [old.get("command")]), command]  # the history, the original first
         command = old.get("command", command)
         saved = saved_config(run_dir)
-        config = dataclasses.replace(saved, steps=config.steps, tensorboard=config.tensorboard or saved.tensorboard,
-                                     **{k: getattr(config, k) for k in (*EXECUTION_SETTINGS, *OUTPUT_SETTINGS)
-                                        if k != "tensorboard"})
         state = json.loads((run_dir / STATE_FILE).read_text())
+        refused = tail_changes(saved, config, int(state["steps"]))
+        if refused:
+            raise ValueError(f"--resume cannot change {', '.join(refused)}: the run, at {int(state['steps']):,} steps, "
+                             "is past the step where they act (they may change on a resume before it)")
+        config = dataclasses.replace(saved, steps=config.steps, tensorboard=config.tensorboard or saved.tensorboard,
+                                     **{k: getattr(config, k) for k in (*EXECUTION_SETTINGS, *OUTPUT_SETTINGS,
+                                                                        *TAIL_SETTINGS) if k != "tensorboard"})
     else:
         if (run_dir / MODEL_FILE).exists():
             raise FileExistsError(f"{run_dir} already holds a policy; pass --resume or pick another --name")
