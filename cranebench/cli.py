@@ -174,7 +174,7 @@ def train(
 
 @app.command("eval")
 def eval_(
-    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, or a path to a saved SB3 policy.")],
+    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, or a path to a saved SB3 policy; append +sampled (A+sampled) to act with actions sampled from its Gaussian, seeded by the episode, as ML-Agents (the paper's toolkit) ran policies.")],
     perturb: Annotated[Optional[list[str]], typer.Option("--perturb", "-p", help="Preset or kind, with optional parameters: slope, slope:grade=0.25. Repeat to compose.")] = None,
     sweep: Annotated[Optional[str], typer.Option(help="One parameter over values, e.g. slope:grade=0,0.05,...,0.3; one evaluation per value.")] = None,
     episodes: Annotated[int, typer.Option(help="Episodes per condition.")] = 1000,
@@ -306,7 +306,7 @@ def _print_summary(config, frame) -> None:
 
 @app.command()
 def sensitivity(
-    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, or a path to a saved SB3 policy.")],
+    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, or a path to a saved SB3 policy; append +sampled (A+sampled) to act with actions sampled from its Gaussian, seeded by the episode, as ML-Agents (the paper's toolkit) ran policies.")],
     param: Annotated[Optional[list[str]], typer.Option("--param", help="KIND.PARAM=LO:HI, a parameter of a perturbation kind and its range, e.g. slope.grade=0:0.3. Repeat for each parameter.")] = None,
     method: Annotated[str, typer.Option(help="'sobol' (Saltelli's scheme, first-order and total indices) or 'morris' (elementary effects, a cheap screening).")] = "sobol",
     n: Annotated[int, typer.Option("--n", help="Base samples (sobol, a power of 2: N x (parameters + 2) episodes) or trajectories (morris: N x (parameters + 1) episodes).")] = 64,
@@ -355,7 +355,7 @@ def sensitivity(
 
 @app.command("worst-case")
 def worst_case(
-    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, or a path to a saved SB3 policy.")],
+    policy: Annotated[str, typer.Argument(help="scripted, random, a name in policies/, or a path to a saved SB3 policy; append +sampled (A+sampled) to act with actions sampled from its Gaussian, seeded by the episode, as ML-Agents (the paper's toolkit) ran policies.")],
     param: Annotated[Optional[list[str]], typer.Option("--param", help="KIND.PARAM=LO:HI, the box to search, as for sensitivity. Repeat for each parameter.")] = None,
     budget: Annotated[int, typer.Option(help="Candidate parameter vectors to evaluate at most (CMA-ES rounds up to whole generations).")] = 64,
     episodes: Annotated[int, typer.Option(help="Episodes per candidate, the same seeds for every candidate.")] = 20,

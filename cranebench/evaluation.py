@@ -255,7 +255,7 @@ class _Run:
         self.out_dir = out_dir = run_dir(config, ref, perturbations)
         self.manifest = manifest = {
             "policy": config.policy, "policy_name": ref.name, "policy_kind": ref.kind,
-            "policy_sha256": ref.sha256, "perturbations": [{"kind": p.kind, **p.params()} for p in perturbations],
+            "policy_actions": ref.actions, "policy_sha256": ref.sha256, "perturbations": [{"kind": p.kind, **p.params()} for p in perturbations],
             "condition": condition_name(config, perturbations), "seed": config.seed, "version": __version__,
             "env_id": ENV_ID, "provenance": provenance(),
         }
@@ -369,7 +369,7 @@ class _Run:
             summary["intervals"].update(retention_interval())
         if not self.from_store:
             write_episodes(frame, self.out_dir / "episodes.parquet", {
-                key: manifest[key] for key in ("policy", "policy_name", "policy_sha256", "condition", "perturbations",
+                key: manifest[key] for key in ("policy", "policy_name", "policy_actions", "policy_sha256", "condition", "perturbations",
                                                "seed", "env_id", "version", "provenance", "design") if key in manifest})
             atomic_write_text(self.summary_path, json.dumps(summary, indent=2) + "\n")
         frame.attrs["summary"] = summary

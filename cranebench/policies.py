@@ -8,10 +8,16 @@ instances have `reset()` (called at the start of each episode) and `predict(obs)
 `scripted`, under the name `package.module.Name`, its hash the module's source; it must be
 deterministic given the observations (the episode's seed reaches the env alone), and importable
 in the evaluation's worker processes (an installed package, or a folder on `sys.path`).
+
+A trained policy acts with its Gaussian's mean. `POLICY+sampled` acts with actions drawn from
+that Gaussian (its learned std), each episode's draws seeded by the episode (`cranebench.seeding`),
+and is stored under that name: how ML-Agents, the paper's toolkit, ran a policy until its release
+19 added deterministic inference (Unity-Technologies/ml-agents pull 5619, December 2021).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib
 import inspect
@@ -28,6 +34,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cranebench.artifacts import BEST_DIR, PACKAGE_POLICIES_DIR, POLICIES_DIR
+from cranebench.seeding import ACTIONS, stream_rng
 
 BUILTIN = ("scripted", "random")
 CONTROLLER_SPEC = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*$")  # package.module:Name
@@ -46,6 +53,15 @@ class PolicyRef:
     sha256: str = ""
     n_stack: int = 8
     target: str = ""  # a controller's package.module:Name
+    # How an SB3 policy acts: "mean" (its Gaussian's mean, SB3's deterministic predict) or
+    # "sampled" (drawn from its Gaussian, seeded by the episode: `POLICY+sampled`).
+    actions: str = "mean"
+
+
+# `resolve("NAME+sampled")`: NAME acting with actions sampled from its Gaussian policy (its
+# learned std), as ML-Agents' inference did until its release 19 added deterministic inference
+# (ml-agents pull 5619, December 2021), so as the paper's policies acted in its evaluation.
+SAMPLED_SUFFIX = "+sampled"
 
 
 def _available(dirs: list[Path]) -> list[str]:
@@ -64,7 +80,15 @@ def _hash(paths: list[Path]) -> str:
 
 
 def resolve(policy: str) -> PolicyRef:
-    """Find POLICY; raise PolicyError naming the valid choices."""
+    """Find POLICY; raise PolicyError naming the valid choices. `POLICY+sampled` (unless a path of
+    that name exists) is POLICY acting with sampled actions, stored under its own name."""
+    if policy.endswith(SAMPLED_SUFFIX) and not Path(policy).exists():
+        base = policy[:-len(SAMPLED_SUFFIX)]
+        ref = resolve(base)
+        if ref.kind != "sb3" or ref.actions != "mean":
+            raise PolicyError(f"{policy!r}: {SAMPLED_SUFFIX} samples the actions of a trained SB3 policy's Gaussian; "
+                              f"{base!r} is {'already sampled' if ref.kind == 'sb3' else 'a ' + ref.kind + ' controller'}")
+        return dataclasses.replace(ref, name=ref.name + SAMPLED_SUFFIX, actions="sampled")
     if policy in BUILTIN:
         return PolicyRef(policy, policy)
     if CONTROLLER_SPEC.match(policy) and not Path(policy).exists():
@@ -217,6 +241,12 @@ class BatchActor:
                 raise PolicyError(f"cannot load policy {ref.model_path}: {type(exc).__name__}: {exc}") from None
             self.model = _LoadedModel(policy)
             self._forward = self._mean_action if _plain_gaussian(policy) else self._predict
+            if ref.actions == "sampled":
+                if not _plain_gaussian(policy):
+                    raise PolicyError(f"{ref.model_path}: {SAMPLED_SUFFIX} needs a plain diagonal Gaussian policy "
+                                      "(PPO's default, without gSDE or squashing)")
+                self._std = policy.log_std.detach().exp().numpy().astype(np.float64)
+                self._noise: dict[int, np.random.Generator] = {}
             self.norm = None
             if ref.norm_path is not None:
                 try:
@@ -235,6 +265,8 @@ class BatchActor:
     def reset(self, slot: int, episode_seed: int) -> None:
         from cranebench.controllers import RandomController, ScriptedController
 
+        if self.ref.actions == "sampled":
+            self._noise[slot] = stream_rng(episode_seed, ACTIONS)
         if self.ref.kind == "scripted":
             ctrl = self._ctrl.get(slot) or ScriptedController(self._nominal)
             ctrl.reset()
@@ -255,8 +287,15 @@ class BatchActor:
                 rows = x[start:start + POLICY_ROWS]
                 if len(rows) < POLICY_ROWS:
                     rows = np.concatenate([rows, np.zeros((POLICY_ROWS - len(rows), *rows.shape[1:]), rows.dtype)])
-                out.append(self._forward(rows)[:min(POLICY_ROWS, n - start)])
-            return np.asarray(np.concatenate(out), dtype=np.float64)
+                out.append((self._raw_mean if self.ref.actions == "sampled" else self._forward)(rows)
+                           [:min(POLICY_ROWS, n - start)])
+            actions = np.asarray(np.concatenate(out), dtype=np.float64)
+            if self.ref.actions == "sampled":  # each slot's own stream, whatever the batch it is in
+                space = self.model.policy.action_space
+                for row, slot in enumerate(slots):
+                    actions[row] += self._std * self._noise[slot].standard_normal(len(self._std))
+                actions = np.clip(actions, space.low, space.high)
+            return actions
         return np.stack([self._ctrl[s].predict(o) for s, o in zip(slots, obs)])
 
     def _predict(self, x: np.ndarray) -> np.ndarray:
@@ -267,6 +306,11 @@ class BatchActor:
         """`policy.predict(x, deterministic=True)` of a plain Gaussian policy, bit for bit, without
         its per-call overhead (checks, mode switches, building the distribution): the mean action,
         clipped to the action space."""
+        space = self.model.policy.action_space
+        return np.clip(self._raw_mean(x), space.low, space.high)
+
+    def _raw_mean(self, x: np.ndarray) -> np.ndarray:
+        """The Gaussian's mean action of a plain Gaussian policy, before any clipping."""
         import torch
         from stable_baselines3.common.policies import BaseModel
 
@@ -274,8 +318,7 @@ class BatchActor:
         with torch.no_grad():
             features = BaseModel.extract_features(policy, torch.as_tensor(x), policy.pi_features_extractor)
             mean = policy.action_net(policy.mlp_extractor.forward_actor(features))
-        space = policy.action_space
-        return np.clip(mean.numpy().reshape((-1, *space.shape)), space.low, space.high)
+        return mean.numpy().reshape((-1, *policy.action_space.shape))
 
 
 def _plain_gaussian(policy) -> bool:

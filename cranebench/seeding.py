@@ -12,6 +12,7 @@ worker count draws the same numbers:
 | an episode's perturbations | (episode seed, PERTURBATIONS) | `stream_rng`, `CraneGraspEnv.reset` |
 | SALib's bootstrap | (seed, BOOTSTRAP), never 0 | `cranebench.sensitivity.bootstrap_seed` |
 | CMA-ES sampling | (seed, SEARCH) | `stream_rng`, `cranebench.worstcase` |
+| sampled actions (`POLICY+sampled`) | (episode seed, ACTIONS) | `stream_rng`, `cranebench.policies.BatchActor` |
 
 Two places keep consecutive seeds, on purpose: the checkpoint evaluation of a training run
 (`EVAL_SEED + i`, `checkpoint_seed`), whose every evaluation must see the episodes that the best
@@ -28,6 +29,7 @@ DEMONSTRATIONS = 0xDE70
 PERTURBATIONS = 0x9E3779B9
 BOOTSTRAP = 0x5A1B
 SEARCH = 0xC3A
+ACTIONS = 0xAC7
 EVAL_SEED = 900_000  # a training run's checkpoint evaluation uses seeds EVAL_SEED + i
 
 
