@@ -11,8 +11,8 @@ in the evaluation's worker processes (an installed package, or a folder on `sys.
 
 A trained policy acts with its Gaussian's mean. `POLICY+sampled` acts with actions drawn from
 that Gaussian (its learned std), each episode's draws seeded by the episode (`cranebench.seeding`),
-and is stored under that name: how ML-Agents, the paper's toolkit, ran a policy until its release
-19 added deterministic inference (Unity-Technologies/ml-agents pull 5619, December 2021).
+and is stored under that name: how ML-Agents, the paper's toolkit, ran a policy until deterministic
+inference was added in late 2021 (Unity-Technologies/ml-agents pull 5619).
 """
 
 from __future__ import annotations
@@ -59,8 +59,8 @@ class PolicyRef:
 
 
 # `resolve("NAME+sampled")`: NAME acting with actions sampled from its Gaussian policy (its
-# learned std), as ML-Agents' inference did until its release 19 added deterministic inference
-# (ml-agents pull 5619, December 2021), so as the paper's policies acted in its evaluation.
+# learned std), as ML-Agents' inference did until deterministic inference was added in late 2021
+# (Unity-Technologies/ml-agents pull 5619), so as the paper's policies acted in its evaluation.
 SAMPLED_SUFFIX = "+sampled"
 
 
