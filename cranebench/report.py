@@ -26,6 +26,7 @@ import pandas as pd
 from cranebench.artifacts import CONFIG_FILE, LOG_FILE, META_FILE
 from cranebench.identity import __version__
 from cranebench.perturbations import PerturbationError, presets
+from cranebench.policies import SAMPLED_SUFFIX
 from cranebench.stats import (
     holm,
     mcnemar_exact,
@@ -62,7 +63,7 @@ MAX_COLUMNS = 4
 MAX_ROWS = 6
 FIGURE_DPI = 120
 # Policies named `<recipe>-seed<k>` are training seed k of a recipe; the recipe table aggregates them.
-SEED_POLICY = re.compile(r"(.+)-seed(\d+)")
+SEED_POLICY = re.compile(r"(.+)-seed(\d+)(\+sampled)?")  # POLICY+sampled: its recipe is RECIPE+sampled
 SEEDS_METHOD = "Student t over training seeds, n-1 df"
 
 
@@ -288,9 +289,9 @@ def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path
         n, k = len(r), int(r["success"].sum())
         ok = r[r["success"]]
         energy = float(ok["energy_q1_q4_J"].mean()) if k else math.nan
-        meta = _training_meta(policies_dir / name)
+        meta = _training_meta(policies_dir / trained_name(name))
         steps = meta.get("steps")
-        chain = training_lineage(policies_dir, name)
+        chain = training_lineage(policies_dir, trained_name(name))
         if steps and len(chain) > 1:  # the runs it started from trained too
             total, _, demo, complete = _lineage_totals(chain)
             steps = f"{total:,}{'' if complete else '+'} over {len(chain)} runs" + (f" + {demo:,} demo" if demo else "")
@@ -310,11 +311,11 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
     """One line per trained policy: how it started, its reward, seed and budget."""
     lines = []
     for name in names:
-        cfg_path = policies_dir / name / CONFIG_FILE
+        cfg_path = policies_dir / trained_name(name) / CONFIG_FILE
         if not cfg_path.exists():
             continue
         cfg = json.loads(cfg_path.read_text())["config"]
-        meta = _training_meta(policies_dir / name)
+        meta = _training_meta(policies_dir / trained_name(name))
         lesson = cfg.get("start_lesson", 0)
         n_lessons = meta.get("n_lessons")
         where = ("on the full task" if n_lessons is not None and lesson >= n_lessons - 1
@@ -459,7 +460,13 @@ RECIPES_CAPTION = (
 def recipe_of(policy: str) -> tuple[str, int] | None:
     """(recipe, training seed) of a policy named `<recipe>-seed<k>`; None for any other name."""
     found = SEED_POLICY.fullmatch(policy)
-    return (found[1], int(found[2])) if found else None
+    return (found[1] + (found[3] or ""), int(found[2])) if found else None
+
+
+def trained_name(policy: str) -> str:
+    """The policy whose training made `policy`: itself, or NAME for `NAME+sampled` (the same
+    weights acting with sampled actions)."""
+    return policy.removesuffix(SAMPLED_SUFFIX)
 
 
 def _paper_retention(policy: str, label: str) -> str:
@@ -470,8 +477,8 @@ def _paper_retention(policy: str, label: str) -> str:
 
 def paper_counterpart(policy: str) -> str:
     """The paper's policy that `policy` (or its recipe) is compared with (`PAPER_COUNTERPART`)."""
-    recipe = recipe_of(policy)
-    name = recipe[0] if recipe else policy
+    recipe = recipe_of(trained_name(policy))
+    name = recipe[0] if recipe else trained_name(policy)
     return PAPER_COUNTERPART.get(name, name)
 
 
@@ -741,7 +748,7 @@ def learning_runs(policies_dir: Path, names: list[str]) -> list[Path]:
     if not policies_dir.is_dir():
         return []
     found: list[Path] = []
-    for name in names:
+    for name in dict.fromkeys(trained_name(n) for n in names):
         siblings = sorted(p for p in policies_dir.iterdir() if p.name.startswith(f"{name}-seed"))
         for run in [policies_dir / name, *siblings]:
             if (run / LOG_FILE).exists() and run not in found:

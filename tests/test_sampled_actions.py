@@ -62,3 +62,10 @@ def test_sampled_evaluations_are_stored_apart_and_repeat_exactly(tmp_path):
 def test_only_a_trained_policy_samples(spec, message):
     with pytest.raises(PolicyError, match=message):
         resolve(spec)
+
+
+def test_the_report_counts_a_sampled_policy_as_its_own_recipe_trained_as_its_weights_were():
+    from cranebench.report import recipe_of, trained_name
+
+    assert recipe_of("T-seed2+sampled") == ("T+sampled", 2) and recipe_of("T-seed2") == ("T", 2)
+    assert trained_name("T-seed2+sampled") == "T-seed2" and trained_name("A-seed1") == "A-seed1"
