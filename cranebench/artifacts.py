@@ -38,3 +38,9 @@ BEST_DIR = "best"
 AVERAGE_DIR = "average"  # `cranebench.averaging`: the weights averaged over the tail of the run
 AVERAGE_FILE = "average.pt"
 AVERAGE_EVAL_FILE = "average_eval_log.csv"  # the checkpoint evaluation of `average/`
+
+# `cranebench.policies.resolve("NAME+sampled")`: NAME acting with actions sampled from its Gaussian
+# policy (its learned std), stored under that name, as ML-Agents' inference did until deterministic
+# inference was added in late 2021 (Unity-Technologies/ml-agents pull 5619), so as the paper's
+# policies acted in its evaluation. Here so that the report reads the name without the policies.
+SAMPLED_SUFFIX = "+sampled"

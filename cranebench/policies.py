@@ -33,7 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cranebench.artifacts import BEST_DIR, PACKAGE_POLICIES_DIR, POLICIES_DIR
+from cranebench.artifacts import BEST_DIR, PACKAGE_POLICIES_DIR, POLICIES_DIR, SAMPLED_SUFFIX
 from cranebench.seeding import ACTIONS, stream_rng
 
 BUILTIN = ("scripted", "random")
@@ -58,10 +58,6 @@ class PolicyRef:
     actions: str = "mean"
 
 
-# `resolve("NAME+sampled")`: NAME acting with actions sampled from its Gaussian policy (its
-# learned std), as ML-Agents' inference did until deterministic inference was added in late 2021
-# (Unity-Technologies/ml-agents pull 5619), so as the paper's policies acted in its evaluation.
-SAMPLED_SUFFIX = "+sampled"
 
 
 def _available(dirs: list[Path]) -> list[str]:

@@ -23,10 +23,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cranebench.artifacts import CONFIG_FILE, LOG_FILE, META_FILE
+from cranebench.artifacts import CONFIG_FILE, LOG_FILE, META_FILE, SAMPLED_SUFFIX
 from cranebench.identity import __version__
 from cranebench.perturbations import PerturbationError, presets
-from cranebench.policies import SAMPLED_SUFFIX
 from cranebench.stats import (
     holm,
     mcnemar_exact,
