@@ -84,18 +84,15 @@ def train(
 ) -> None:
     """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D)."""
     import dataclasses
-    import json
 
     from cranebench.training import (
         EXECUTION_SETTINGS,
         OUTPUT_SETTINGS,
-        STATE_FILE,
         TAIL_SETTINGS,
         RunFinished,
         TrainConfig,
         config_with_overrides,
         saved_config,
-        tail_changes,
     )
     from cranebench.training import train as run_training
 
@@ -119,12 +116,10 @@ def train(
             config = dataclasses.replace(saved, steps=steps if steps is not None else saved.steps,
                                          **{k: v for k, v in changed.items() if v is not None})
             config = config_with_overrides(config, config_file, set_ or [])
+            # TAIL_SETTINGS may change before the step where they act; `train` refuses the rest.
             free = (*EXECUTION_SETTINGS, *OUTPUT_SETTINGS)
             fixed = [f.name for f in dataclasses.fields(config) if f.name not in (*free, *TAIL_SETTINGS, "steps")
                      and getattr(config, f.name) != getattr(saved, f.name)]
-            state_path = policies_dir / run_name / STATE_FILE
-            done = int(json.loads(state_path.read_text())["steps"]) if state_path.exists() else 0
-            fixed += tail_changes(saved, config, done)
             if fixed or envs is not None or energy or seed:
                 what = ", ".join(fixed or ["--envs" if envs is not None else "--energy" if energy else "--seed"])
                 raise ValueError(f"--resume continues a run with the settings it was started with; it cannot change "

@@ -58,8 +58,6 @@ class PolicyRef:
     actions: str = "mean"
 
 
-
-
 def _available(dirs: list[Path]) -> list[str]:
     names = set()
     for d in dirs:
@@ -219,6 +217,7 @@ class BatchActor:
     def __init__(self, ref: PolicyRef):
         self.ref = ref
         self._ctrl: dict[int, object] = {}
+        self._noise: dict[int, np.random.Generator] | None = None  # each slot's action noise (sampled actions)
         if ref.kind == "sb3":
             import torch
 
@@ -241,8 +240,9 @@ class BatchActor:
                 if not _plain_gaussian(policy):
                     raise PolicyError(f"{ref.model_path}: {SAMPLED_SUFFIX} needs a plain diagonal Gaussian policy "
                                       "(PPO's default, without gSDE or squashing)")
+                self._forward = self._raw_mean  # the noise is added, and the sum clipped, per slot in `act`
                 self._std = policy.log_std.detach().exp().numpy().astype(np.float64)
-                self._noise: dict[int, np.random.Generator] = {}
+                self._noise = {}
             self.norm = None
             if ref.norm_path is not None:
                 try:
@@ -261,7 +261,7 @@ class BatchActor:
     def reset(self, slot: int, episode_seed: int) -> None:
         from cranebench.controllers import RandomController, ScriptedController
 
-        if self.ref.actions == "sampled":
+        if self._noise is not None:
             self._noise[slot] = stream_rng(episode_seed, ACTIONS)
         if self.ref.kind == "scripted":
             ctrl = self._ctrl.get(slot) or ScriptedController(self._nominal)
@@ -283,10 +283,9 @@ class BatchActor:
                 rows = x[start:start + POLICY_ROWS]
                 if len(rows) < POLICY_ROWS:
                     rows = np.concatenate([rows, np.zeros((POLICY_ROWS - len(rows), *rows.shape[1:]), rows.dtype)])
-                out.append((self._raw_mean if self.ref.actions == "sampled" else self._forward)(rows)
-                           [:min(POLICY_ROWS, n - start)])
+                out.append(self._forward(rows)[:min(POLICY_ROWS, n - start)])
             actions = np.asarray(np.concatenate(out), dtype=np.float64)
-            if self.ref.actions == "sampled":  # each slot's own stream, whatever the batch it is in
+            if self._noise is not None:  # each slot's own stream, whatever the batch it is in
                 space = self.model.policy.action_space
                 for row, slot in enumerate(slots):
                     actions[row] += self._std * self._noise[slot].standard_normal(len(self._std))

@@ -62,7 +62,7 @@ MAX_COLUMNS = 4
 MAX_ROWS = 6
 FIGURE_DPI = 120
 # Policies named `<recipe>-seed<k>` are training seed k of a recipe; the recipe table aggregates them.
-SEED_POLICY = re.compile(r"(.+)-seed(\d+)(\+sampled)?")  # POLICY+sampled: its recipe is RECIPE+sampled
+SEED_POLICY = re.compile(rf"(.+)-seed(\d+)({re.escape(SAMPLED_SUFFIX)})?")  # NAME+sampled: recipe RECIPE+sampled
 SEEDS_METHOD = "Student t over training seeds, n-1 df"
 
 

@@ -174,7 +174,8 @@ class TrainConfig:
     # Gaussian's std is capped before every rollout, the cap falling log-linearly from each action
     # dimension's std at that step to `std_final` over half the remaining steps, then held there to
     # the end. Evaluated policies act with the mean; the runs of the default recipe ended at std
-    # 0.14, where sampled actions grasped 97% and the mean 83% (T-seed4, reports/training-ablation/).
+    # 0.14, where sampled actions grasped 95.3-97.0% of 1,000 episodes and the mean 80.4-92.9%
+    # (T-seed1..4; reports/training-ablation/, session 21, where three annealed runs gained nothing).
     # 1: off. A resume may set or change both while neither the old nor the new start is reached.
     std_anneal_from: float = 1.0
     std_final: float = 0.03
@@ -604,6 +605,8 @@ def tail_changes(saved: TrainConfig, config: TrainConfig, done: int) -> list[str
     changed = [k for k in TAIL_SETTINGS if getattr(saved, k) != getattr(config, k)]
     acted = done >= min(tail_start(dataclasses.replace(saved, steps=config.steps)), tail_start(config))
     return changed if acted else []
+
+
 # Options of `cranebench train` that set a field; every other field is set with --set FIELD=VALUE.
 _TRAIN_OPTIONS = {"name": "--name", "seed": "--seed", "steps": "--steps", "n_envs": "--envs",
                   "vec_env": "--vec-env", "workers": "--workers"}
