@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -16,9 +17,16 @@ def load() -> str:
 
 
 def extract(rev: str, into: Path) -> Path:
-    """The package and presets of git revision `rev`, extracted under `into`."""
+    """The package and presets of git revision `rev`, extracted under `into`, with its compiled
+    substep loop built in place where the revision has one (`setup.py`) and a compiler is found,
+    as an install would build it (else that revision's env runs its loop in Python)."""
     into.mkdir(parents=True, exist_ok=True)
-    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "cranebench", "perturbations"],
-                             capture_output=True, check=True).stdout
+    paths = ["cranebench", "perturbations"]
+    if subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", f"{rev}:setup.py"], capture_output=True).returncode == 0:
+        paths.append("setup.py")
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, *paths], capture_output=True, check=True).stdout
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    if (into / "setup.py").exists():
+        subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "--inplace"], cwd=into, capture_output=True,
+                       check=False)
     return into

@@ -8,6 +8,12 @@ physics; the rest is the env's Python work. The second pass's own wall time give
 within one pass (its timing calls, about 0.3 us per `mj_step`, count as the env's), which a load
 that drifts between the two passes cannot skew.
 
+Where the env runs its substeps in C (`cranebench/_substeps.c`, `CranePhysics.native`), that
+second pass runs the env's Python loop instead, whose every `mj_step` call can be timed; the same
+physics runs faster in the C loop (no Python between the substeps to evict the caches, no binding
+call per substep), so a third pass times each call of the C loop whole, on the same trajectory,
+and the ratio of the env as shipped to that stricter ceiling is the figure the target is held to.
+
 Target (env-fidelity issue): ratio >= 0.8.
 
     python benchmarks/env_throughput.py [--steps 3000] [--rounds 3] [--baseline REV]
@@ -77,12 +83,19 @@ def replay(env, actions: list, seed: int) -> float:
     return time.perf_counter() - t0
 
 
-def physics_time(env, actions: list, seed: int) -> tuple[float, int, float]:
-    """Summed duration (s) and count of the env's own mj_step calls on the same replay, and the
-    wall time (s) of that replay, timing included."""
+def physics_time(env, actions: list, seed: int, native: bool) -> tuple[float, int, float]:
+    """Summed duration (s) and count of the env's own physics calls on the same replay, and the
+    wall time (s) of that replay, timing included. With `native` False the env runs its substep
+    loop in Python (`CranePhysics.native`) and every substep is one timed `mj_step` call; with
+    `native` True the env runs as shipped and each call of its C loop (a time step's substeps, or
+    those left after a flow limit acted) is timed whole, its rate limit, metering and speed checks
+    included, beside the `mj_step` calls of resets and settling. The trajectory is the same bit for bit
+    (`Meter.round` checks it)."""
     import mujoco
 
-    step = mujoco.mj_step
+    import cranebench.physics as physics_module
+
+    step, run = mujoco.mj_step, getattr(physics_module, "_run", None)
     clock = time.perf_counter
     spent = [0.0, 0]
 
@@ -91,11 +104,25 @@ def physics_time(env, actions: list, seed: int) -> tuple[float, int, float]:
         step(m, d)
         spent[0] += clock() - t
         spent[1] += 1
+
+    def timed_run(loop, first):
+        t = clock()
+        k = run(loop, first)
+        spent[0] += clock() - t
+        spent[1] += min(k + 1, env.physics.substeps) - first  # the substeps it stepped
+        return k
+    was_native = getattr(env.physics, "native", False)
     mujoco.mj_step = timed
+    env.physics.native = native
+    if native:
+        physics_module._run = timed_run
     try:
         wall = replay(env, actions, seed)
     finally:
         mujoco.mj_step = step
+        env.physics.native = was_native
+        if run is not None:
+            physics_module._run = run
     return spent[0], spent[1], wall
 
 
@@ -112,11 +139,22 @@ class Meter:
         self.ctrl = ScriptedController(self.env.model)
 
     def round(self, steps: int, seed: int) -> dict:
+        physics = self.env.physics
         actions, digest = record_actions(self.env, self.ctrl, steps, seed)
+        native = getattr(physics, "native", False)
+        if native:  # the Python loop, which physics_time times, must walk the same trajectory
+            physics.native = False
+            python_digest = record_actions(self.env, self.ctrl, steps, seed)[1]
+            physics.native = True
+            if python_digest != digest:
+                raise SystemExit("the env's C and Python substep loops walked different trajectories")
         env_s = replay(self.env, actions, seed)
-        phys_s, calls, timed_s = physics_time(self.env, actions, seed)
-        return {"env_s": env_s, "phys_s": phys_s, "timed_s": timed_s, "calls": calls, "digest": digest,
-                "package": self.package}
+        phys_s, calls, timed_s = physics_time(self.env, actions, seed, native=False)
+        out = {"env_s": env_s, "phys_s": phys_s, "timed_s": timed_s, "calls": calls, "digest": digest,
+               "package": self.package, "loop": "C" if native else "Python"}
+        if native:  # the C loop's own physics time: faster than the Python loop's mj_step calls
+            out["native_phys_s"], out["native_calls"], out["native_timed_s"] = physics_time(self.env, actions, seed, native=True)
+        return out
 
 
 def worker() -> None:
@@ -166,9 +204,25 @@ def report(name: str, steps: int, rounds: list[dict]) -> float:
     print(f"mj_step/s on the env's trajectory  {calls / phys_t:10.0f}")
     print(f"physics ceiling, env steps/s       {steps / phys_t:10.0f}")
     print(f"env steps/s                        {steps / env_t:10.0f}")
-    print(f"ratio env / ceiling                {phys_t / env_t:10.2f}   (target >= 0.80; rounds: {ratios})")
+    print(f"ratio env / ceiling                {phys_t / env_t:10.2f}   (rounds: {ratios}; the ceiling's mj_step called from Python, substep by substep)")
     print(f"  the same within the timed pass   {float(np.median(one_pass)):10.2f}   (rounds: "
           f"{', '.join(f'{x:.2f}' for x in one_pass)}; timing included, immune to load drifting between passes)")
+    print(f"substep loop                       {rounds[-1]['loop']:>10s}")
+    if "native_phys_s" not in rounds[-1]:
+        return phys_t / env_t
+    # The env as shipped runs its substeps in C, where the same physics takes less time than
+    # through mj_step calls from Python between bookkeeping (warm caches, no binding per call):
+    # the strict ceiling is the C loop's own time, and the share of the env's step it leaves is
+    # the figure the target is held to.
+    native_t = float(np.median([r["native_phys_s"] for r in rounds]))
+    strict = [r["native_phys_s"] / r["env_s"] for r in rounds]
+    one_pass = [r["native_phys_s"] / r["native_timed_s"] for r in rounds]
+    print(f"physics in the C loop, env steps/s {steps / native_t:10.0f}   (its calls timed whole; resets' mj_step calls beside them)")
+    print(f"ratio env / that ceiling           {float(np.median(strict)):10.2f}   (target >= 0.80; rounds: "
+          f"{', '.join(f'{x:.2f}' for x in strict)}; the physics share of the env as shipped)")
+    print(f"  the same within its timed pass   {float(np.median(one_pass)):10.2f}   (rounds: "
+          f"{', '.join(f'{x:.2f}' for x in one_pass)})")
+    return min(phys_t / env_t, native_t / env_t)
     return phys_t / env_t
 
 
@@ -205,7 +259,9 @@ def main() -> None:
     now, base = results.values()
     same = all(a["digest"] == b["digest"] for a, b in zip(now, base))
     print(f"trajectories (obs, rewards, infos) identical to the baseline's: {'yes' if same else 'NO'}")
-    print(f"ratio now / baseline {ratios['now'] / ratios[f'baseline {rev}']:.2f}")
+    print(f"ratio now / baseline {ratios['now'] / ratios[f'baseline {rev}']:.2f}   (of the ratios above: the stricter of each)")
+    speedups = [b["env_s"] / a["env_s"] for a, b in zip(now, base)]
+    print(f"env steps/s now / baseline {float(np.median(speedups)):.2f}   (paired rounds: {', '.join(f'{x:.2f}' for x in speedups)})")
     print(load())
 
 

@@ -4,12 +4,17 @@
 compiles the scene with the perturbations' structural edits, calibrates what the task needs from
 the model itself (home pose, closed-claw opening, the servos' static offsets), advances one 20 ms
 time step under flow-limited hydraulic motors while metering their work, and classifies contacts.
-The task (`cranebench.env.CraneGraspEnv`) reads the crane only through it.
+The task (`cranebench.env.CraneGraspEnv`) reads the crane only through it. A time step's substeps
+run in C (`cranebench/_substeps.c`) where the install built it, else in Python: the same
+trajectories bit for bit (tests/test_substeps.py).
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
+import os
 from operator import itemgetter, mul
 from pathlib import Path
 from typing import Sequence
@@ -49,6 +54,38 @@ LIMIT_TOL = 0.005  # rad or m from a range limit counts as at the limit
 BUNK, STRIKE, LOG_CLAW_R, LOG_CLAW_L, LOG_SUPPORT = 1, 2, 4, 8, 16
 BOTH_CLAWS = LOG_CLAW_R | LOG_CLAW_L
 _OBJ_SITE = int(mujoco.mjtObj.mjOBJ_SITE)
+
+
+try:
+    from cranebench._substeps import run as _run
+except ImportError:  # not built: `CranePhysics` runs its substep loop in Python
+    _run = None
+
+
+@functools.cache
+def native_step_address() -> int | None:
+    """The address of `mj_step` in the MuJoCo library that the bindings loaded, for the substep
+    loop in C (`cranebench._substeps`), or None where that loop was not built (no C compiler at
+    install) or the library is not found loaded under the bindings' folder (then the loop runs in
+    Python, with the same results)."""
+    try:
+        from cranebench import _substeps  # noqa: F401 (built by setup.py where a compiler is found)
+    except ImportError:
+        return None
+    noload = getattr(os, "RTLD_NOLOAD", None)
+    if noload is None:  # no way to ask for the library already loaded (Windows)
+        return None
+    folder = Path(mujoco.__file__).resolve().parent
+    for path in sorted(folder.glob("libmujoco.so*")) + sorted(folder.glob("libmujoco*.dylib")):
+        try:
+            lib = ctypes.CDLL(str(path), mode=noload | getattr(os, "RTLD_NOW", 0))
+        except OSError:  # not loaded: not the bindings' library
+            continue
+        lib.mj_version.restype = ctypes.c_int
+        if lib.mj_version() != mujoco.mj_version():
+            continue
+        return ctypes.cast(lib.mj_step, ctypes.c_void_p).value
+    return None
 
 
 def over_speed_bound(inv_limit: float) -> float:
@@ -172,6 +209,8 @@ class CranePhysics:
         self._pending = 0
         energy = np.zeros((PENDING_TIME_STEPS, len(ACTUATORS)))  # each pending time step's work
         self._pending_views = [(self._power[:k], energy[:k], list(energy[:k])) for k in range(PENDING_TIME_STEPS + 1)]
+        self._target = np.zeros(len(ACTUATORS))  # the time step's target speeds, read by the loop in C
+        self._native = True  # run the substep loop in C where it was built (`native`)
         self.calibrate()
 
     # -- calibration, from the model itself ----------------------------------------------------
@@ -193,6 +232,35 @@ class CranePhysics:
         self.force_saturated = FORCE_SATURATION * m.actuator_forcerange[self.act_ids[:3], 1]
         self._saturated = self.force_saturated.tolist()
         self.hold_offset = self._static_offsets()
+        self._loop = self._native_loop() if self._native else None
+
+    @property
+    def native(self) -> bool:
+        """Whether `time_step` runs its substep loop in C (`cranebench._substeps`). Both loops give
+        the same trajectories bit for bit; set False to run the Python one (the env benchmark times
+        MuJoCo's `mj_step` through it)."""
+        return self._loop is not None
+
+    @native.setter
+    def native(self, on: bool) -> None:
+        if self._pending:  # the Python loop's power not yet added: the C loop adds its own at once
+            self._add_pending_work()
+        self._native = bool(on)
+        self._loop = self._native_loop() if self._native else None
+
+    def _native_loop(self):
+        """The C loop's handle over this model and data, or None where it is not available."""
+        step = native_step_address()
+        if step is None or self.model.nu != len(ACTUATORS):
+            return None
+        from cranebench import _substeps
+
+        d = self.data
+        over, under = zip(*self._speed_bounds)
+        arrays = (self._force, self._velocity, self.qvel, self._ctrl, self.u, self._target, self._work)
+        return _substeps.loop(step, self.model._address, d._address, *(a.ctypes.data for a in arrays),
+                              self.substeps, self._dt, self.act_ids.tolist(), self.act_dofs.tolist(), over, under,
+                              self.rate.tolist())
 
     def _home_pose(self) -> np.ndarray:
         q123 = self.kinematics.boom_tip_ik(HOME_TIP_M, HOME_Q4_M)
@@ -339,8 +407,17 @@ class CranePhysics:
         The target sent to each servo moves toward `target` by at most 1/30 of its speed limit;
         each motor's positive mechanical power `f * v` is integrated over every substep (no
         recuperation) into `work`; a motor faster than its flow limit after a substep is slowed
-        to it (`_limit_speed`).
+        to it (`_limit_speed`). The substeps run in C (`native`) or, the same, in Python.
         """
+        loop = self._loop
+        if loop is not None:  # what follows, in C (`cranebench/_substeps.c`), its work added at once
+            self._target[:] = target
+            n, run = self.substeps, _run
+            k = run(loop, 0)
+            while k < n:  # substep k left a motor over its flow limit
+                self._limit_speed(self._motor_speeds(self.qvel.tolist()))
+                k = run(loop, k + 1)
+            return
         m, d = self.model, self.data
         u = self.u
         step = target - u

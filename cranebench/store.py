@@ -32,9 +32,10 @@ import pandas as pd
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 # The modules that define the env and its physics (the scripted controller included: it is a policy
-# of the benchmark) and the seeds of its episodes; any change to them can change an episode's outcome.
-ENV_SOURCES = ("env.py", "physics.py", "observation.py", "model.py", "perturbations.py", "controllers.py",
-               "curriculum.py", "seeding.py")
+# of the benchmark; the substep loop in C too, installed beside them) and the seeds of its episodes;
+# any change to them can change an episode's outcome.
+ENV_SOURCES = ("env.py", "physics.py", "_substeps.c", "observation.py", "model.py", "perturbations.py",
+               "controllers.py", "curriculum.py", "seeding.py")
 MODEL_GLOB = "assets/forwarder/*.xml"
 VERSIONED = ("mujoco", "gymnasium", "stable_baselines3", "torch", "numpy")
 # Provenance fields a resume must match, with the words that name them in a refusal.

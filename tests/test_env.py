@@ -314,7 +314,10 @@ def test_render_rgb_array():
 
 
 def _speeds_seen_by_physics(monkeypatch, env):
-    """Record |qvel| / limit of each motor at the start of every physics substep."""
+    """Record |qvel| / limit of each motor at the start of every physics substep (through the
+    substep loop in Python, whose `mj_step` calls can be watched; the loop in C walks the same
+    trajectory bit for bit, tests/test_substeps.py)."""
+    monkeypatch.setattr(env.physics, "native", False)
     seen = []
     step = mujoco.mj_step
 

@@ -68,6 +68,7 @@ def test_actuator_weakness_caps_force_and_speed(monkeypatch):
     nominal = CraneGraspEnv()
     np.testing.assert_array_equal(env.speed_limit, nominal.speed_limit)  # the command interface
     seen_v, seen_f = [], []
+    monkeypatch.setattr(env.physics, "native", False)  # watch every substep (the C loop's are the same, tests/test_substeps.py)
     step = mujoco.mj_step
 
     def recording(m, d):

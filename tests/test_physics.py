@@ -88,6 +88,7 @@ def test_work_added_when_read_is_the_work_of_each_time_step(physics, monkeypatch
     step's `max(f * v, 0)`, summed over its substeps in order, times the substep gives, whether it
     is read after every time step or once after more time steps than the buffer holds."""
     power = []
+    monkeypatch.setattr(physics, "native", False)  # watch every substep (the C loop's are the same, tests/test_substeps.py)
     step = mujoco.mj_step
 
     def metered_step(m, d):
