@@ -27,6 +27,9 @@ def extract(rev: str, into: Path) -> Path:
     archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, *paths], capture_output=True, check=True).stdout
     subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
     if (into / "setup.py").exists():
-        subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "--inplace"], cwd=into, capture_output=True,
-                       check=False)
+        built = subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "--inplace"], cwd=into,
+                               capture_output=True, text=True, check=False)
+        if built.returncode or not [f for f in (into / "cranebench").glob("_substeps.*") if f.suffix != ".c"]:
+            print(f"warning: {rev}'s substep loop in C did not build; that revision runs its Python loop\n"
+                  f"{built.stderr.strip()[-500:]}", file=sys.stderr)
     return into

@@ -1,20 +1,24 @@
 /* The substep loop of `cranebench.physics.CranePhysics.time_step`, in C.
 
-   A 20 ms time step is `substeps` calls of MuJoCo's `mj_step`; after each one the env meters each
-   motor's power `f * v` and checks every motor against its flow limit. In Python that bookkeeping
-   costs about as much per substep as a third of the physics; here it costs nothing next to it.
+   A 20 ms time step moves each servo's target toward the commanded speed by at most its rate,
+   then runs `substeps` calls of MuJoCo's `mj_step`; after each one the env meters each motor's
+   power `f * v` and checks every motor against its flow limit, and at the end adds the time step's
+   positive work. Between physics steps that bookkeeping cost Python about a quarter of an env step.
 
-   The loop does exactly what the Python loop does, in the same IEEE operations (one product per
-   motor, the same comparisons), so both give the same trajectories bit for bit; the tests compare
-   them. It stops after the first substep that leaves a motor over its flow limit and returns that
-   substep's index: slowing the motor (`CranePhysics._limit_speed`) stays in Python, and the
-   caller resumes the loop at the next substep.
+   The loop does exactly what the Python loop does, in the same IEEE operations (numpy's maximum
+   and minimum, one product per motor, the substeps' energies summed in order; no fused
+   multiply-add, `setup.py`), so both give the same trajectories bit for bit; the tests compare them.
+   It stops after the first substep that leaves a motor over its flow limit and returns that
+   substep's index: slowing the motor (`CranePhysics._limit_speed`) stays in Python, and the caller
+   resumes the loop at the next substep.
 
    `mj_step` is called through the address of the function in the MuJoCo library the Python
    bindings have loaded (found with ctypes), and the model, data and arrays through the addresses
-   of the bindings' own buffers, which never move; so this file includes no MuJoCo header and
-   depends on no MuJoCo version beyond `mj_step`'s signature. Built where a C compiler is found
-   (`setup.py`, optional); without it the env runs the Python loop, with the same results. */
+   of the bindings' own buffers, which never move and which the loop's handle keeps alive; so this
+   file includes no MuJoCo header and depends on no MuJoCo version beyond `mj_step`'s signature.
+   One difference remains: a fatal MuJoCo error inside `mj_step` (`mju_error`, not a warning) ends
+   the process here, where the bindings' call raises `mujoco.FatalError`. Built where a C compiler
+   is found (`setup.py`, optional); without it the env runs the Python loop, with the same results. */
 
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -47,7 +51,9 @@ typedef struct {
     double power[];             /* substeps x MOTORS: f * v after each substep */
 } Loop;
 
-/* numpy's maximum and minimum, NaN and signed zeros included */
+/* numpy's maximum and minimum for NaN (propagated); on a tie of +0 and -0 numpy may return the
+   other zero, which changes nothing here: a tie in the rate limit needs a rate of 0, and the sign of
+   a zero energy vanishes when it is added to the work, which starts at +0. */
 static inline double np_max(double a, double b) { return (a >= b || a != a) ? a : b; }
 static inline double np_min(double a, double b) { return (a <= b || a != a) ? a : b; }
 
@@ -73,26 +79,37 @@ static int numbers(PyObject *seq, int integers, Py_ssize_t *ints, double *floats
             ints[i] = PyNumber_AsSsize_t(item, PyExc_OverflowError);
         else
             floats[i] = PyFloat_AsDouble(item);
+        if (PyErr_Occurred()) {
+            Py_DECREF(fast);
+            return -1;
+        }
     }
     Py_DECREF(fast);
-    return PyErr_Occurred() ? -1 : 0;
+    return 0;
 }
 
 static void loop_free(PyObject *capsule) {
+    Py_XDECREF((PyObject *)PyCapsule_GetContext(capsule));
     free(PyCapsule_GetPointer(capsule, CAPSULE));
 }
 
-/* loop(step, model, data, force, velocity, qvel, ctrl, u, target, work, substeps, dt, act_ids,
-        dofs, over, under, rate) -> a capsule.
-   The first ten are addresses (ints) of the function and of the arrays (float64, MOTORS values but
-   qvel); the last five sequences of MOTORS numbers. */
+/* loop(owners, step, model, data, force, velocity, qvel, ctrl, u, target, work, nu, nv, substeps,
+        dt, act_ids, dofs, over, under, rate) -> a capsule.
+   `owners` (any object: the model, the data and the arrays) is kept alive with the capsule; then
+   ten addresses (ints) of the function and of the arrays (float64: nu values, qvel nv, the rest
+   MOTORS); the last five sequences of MOTORS numbers. */
 static PyObject *make_loop(PyObject *self, PyObject *args) {
-    PyObject *a[10], *seqs[5];
-    Py_ssize_t substeps;
+    PyObject *owners, *a[10], *seqs[5];
+    Py_ssize_t nu, nv, substeps;
     double dt;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOOndOOOOO", &a[0], &a[1], &a[2], &a[3], &a[4], &a[5], &a[6], &a[7],
-                          &a[8], &a[9], &substeps, &dt, &seqs[0], &seqs[1], &seqs[2], &seqs[3], &seqs[4]))
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOnnndOOOOO", &owners, &a[0], &a[1], &a[2], &a[3], &a[4], &a[5], &a[6],
+                          &a[7], &a[8], &a[9], &nu, &nv, &substeps, &dt, &seqs[0], &seqs[1], &seqs[2], &seqs[3],
+                          &seqs[4]))
         return NULL;
+    if (nu != MOTORS) {
+        PyErr_Format(PyExc_ValueError, "the loop meters %d actuators, the model has %zd", MOTORS, nu);
+        return NULL;
+    }
     void *p[10];
     for (int i = 0; i < 10; i++)
         if ((p[i] = address(a[i])) == NULL)
@@ -122,9 +139,24 @@ static PyObject *make_loop(PyObject *self, PyObject *args) {
         free(loop);
         return NULL;
     }
+    for (int i = 0; i < MOTORS; i++) {
+        if (loop->act_ids[i] < 0 || loop->act_ids[i] >= nu || loop->dofs[i] < 0 || loop->dofs[i] >= nv) {
+            PyErr_SetString(PyExc_ValueError, "act_ids must be actuators (0 to nu - 1) and dofs dofs (0 to nv - 1)");
+            free(loop);
+            return NULL;
+        }
+    }
     PyObject *capsule = PyCapsule_New(loop, CAPSULE, loop_free);
-    if (capsule == NULL)
+    if (capsule == NULL) {
         free(loop);
+        return NULL;
+    }
+    Py_INCREF(owners);
+    if (PyCapsule_SetContext(capsule, owners)) {
+        Py_DECREF(owners);
+        Py_DECREF(capsule);
+        return NULL;
+    }
     return capsule;
 }
 
@@ -192,7 +224,7 @@ static PyObject *run(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
 
 static PyMethodDef methods[] = {
     {"loop", make_loop, METH_VARARGS,
-     "loop(step, model, data, force, velocity, qvel, ctrl, u, target, work, substeps, dt, act_ids, dofs, over, under, rate) -> capsule"},
+     "loop(owners, step, model, data, force, velocity, qvel, ctrl, u, target, work, nu, nv, substeps, dt, act_ids, dofs, over, under, rate) -> capsule"},
     {"run", (PyCFunction)(void (*)(void))run, METH_FASTCALL,
      "run(loop, first) -> the first substep that left a motor over its flow limit, or substeps (the time step done)"},
     {NULL, NULL, 0, NULL},
@@ -200,4 +232,16 @@ static PyMethodDef methods[] = {
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_substeps", "The env's substep loop in C.", -1, methods};
 
-PyMODINIT_FUNC PyInit__substeps(void) { return PyModule_Create(&module); }
+#ifndef SOURCE_SHA256
+#define SOURCE_SHA256 ""
+#endif
+
+PyMODINIT_FUNC PyInit__substeps(void) {
+    PyObject *m = PyModule_Create(&module);
+    /* the sha256 of this file when it was built (setup.py), for the package to tell a stale build */
+    if (m != NULL && PyModule_AddStringConstant(m, "SOURCE_SHA256", SOURCE_SHA256)) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import hashlib
 import math
 import os
+import warnings
 from operator import itemgetter, mul
 from pathlib import Path
 from typing import Sequence
@@ -69,8 +71,14 @@ def native_step_address() -> int | None:
     install) or the library is not found loaded under the bindings' folder (then the loop runs in
     Python, with the same results)."""
     try:
-        from cranebench import _substeps  # noqa: F401 (built by setup.py where a compiler is found)
+        from cranebench import _substeps  # built by setup.py where a compiler is found
     except ImportError:
+        return None
+    source = Path(__file__).resolve().parent / "_substeps.c"
+    built = getattr(_substeps, "SOURCE_SHA256", "")
+    if not source.exists() or hashlib.sha256(source.read_bytes()).hexdigest() != built:
+        warnings.warn(f"{_substeps.__file__} was built from another {source.name} than the one beside it "
+                      "(reinstall the package to rebuild it); the env runs its substep loop in Python", stacklevel=2)
         return None
     noload = getattr(os, "RTLD_NOLOAD", None)
     if noload is None:  # no way to ask for the library already loaded (Windows)
@@ -255,12 +263,12 @@ class CranePhysics:
             return None
         from cranebench import _substeps
 
-        d = self.data
+        m, d = self.model, self.data
         over, under = zip(*self._speed_bounds)
         arrays = (self._force, self._velocity, self.qvel, self._ctrl, self.u, self._target, self._work)
-        return _substeps.loop(step, self.model._address, d._address, *(a.ctypes.data for a in arrays),
-                              self.substeps, self._dt, self.act_ids.tolist(), self.act_dofs.tolist(), over, under,
-                              self.rate.tolist())
+        return _substeps.loop((m, d, arrays), step, m._address, d._address, *(a.ctypes.data for a in arrays),
+                              m.nu, m.nv, self.substeps, self._dt, self.act_ids.tolist(), self.act_dofs.tolist(),
+                              over, under, self.rate.tolist())
 
     def _home_pose(self) -> np.ndarray:
         q123 = self.kinematics.boom_tip_ik(HOME_TIP_M, HOME_Q4_M)

@@ -109,13 +109,40 @@ def test_native_switch_and_model_checks():
     assert physics.native
     from cranebench import _substeps
 
+    m, d = physics.model, physics.data
+
+    def loop(act_ids=tuple(range(6)), dofs=tuple(range(6)), nu=6):
+        return _substeps.loop(None, native_step_address(), m._address, d._address, *[1] * 7, nu, m.nv, 5, 0.004,
+                              act_ids, dofs, [1.0] * 6, [-1.0] * 6, [0.1] * 6)
     with pytest.raises(ValueError, match="need 6 values"):
-        _substeps.loop(native_step_address(), physics.model._address, physics.data._address, *[1] * 7, 5, 0.004,
-                       [0, 1], list(range(6)), [1.0] * 6, [-1.0] * 6, [0.1] * 6)
+        loop(act_ids=[0, 1])
+    with pytest.raises(ValueError, match="dofs dofs"):
+        loop(dofs=[0, 1, 2, 3, 4, m.nv])
+    with pytest.raises(ValueError, match="meters 6 actuators"):
+        loop(nu=7)
+    with pytest.raises(TypeError):
+        loop(dofs=[0, 1, 2, 3, 4, "q"])
     with pytest.raises(TypeError, match="2 arguments"):
         _substeps.run(physics._loop, 0, 0)
     with pytest.raises(ValueError, match="a substep of the time step"):
         _substeps.run(physics._loop, physics.substeps + 1)
+
+
+def test_a_build_of_another_source_is_not_run(monkeypatch):
+    """An editable install is not rebuilt when `_substeps.c` changes: a module built from another
+    source than the one beside it (whose hash the records carry) is refused, with a warning."""
+    from cranebench import _substeps
+
+    monkeypatch.setattr(_substeps, "SOURCE_SHA256", "0" * 64)
+    native_step_address.cache_clear()
+    try:
+        with pytest.warns(UserWarning, match="built from another _substeps.c"):
+            assert native_step_address() is None
+        assert not CranePhysics().native
+    finally:
+        monkeypatch.undo()
+        native_step_address.cache_clear()
+    assert native_step_address() is not None
 
 
 def test_switching_loops_mid_episode_changes_nothing():
