@@ -157,6 +157,14 @@ class Meter:
                "package": self.package, "loop": "C" if native else "Python"}
         if native:  # the C loop's own physics time: faster than the Python loop's mj_step calls
             out["native_phys_s"], out["native_calls"], out["native_timed_s"] = physics_time(self.env, actions, seed, native=True)
+            # The same replay through the Python loop, beside another through the C loop, in turn:
+            # the speed the C loop gives, paired against a load that drifts.
+            times = {}
+            for loop in ((False, True) if (seed // 100) % 2 == 0 else (True, False)):  # in turn, round by round
+                physics.native = loop
+                times[loop] = replay(self.env, actions, seed)
+            physics.native = True
+            out["paired_s"] = (times[True], times[False])
         return out
 
 
@@ -227,6 +235,9 @@ def report(name: str, steps: int, rounds: list[dict]) -> float:
           f"{', '.join(f'{x:.2f}' for x in strict)}; the physics share of the env as shipped)")
     print(f"  the same within its timed pass   {float(np.median(one_pass)):10.2f}   (rounds: "
           f"{', '.join(f'{x:.2f}' for x in one_pass)})")
+    speedups = [python_s / c_s for c_s, python_s in (r["paired_s"] for r in rounds)]
+    print(f"env steps/s, C loop / Python loop  {float(np.median(speedups)):10.2f}   (rounds: "
+          f"{', '.join(f'{x:.2f}' for x in speedups)}; the same replay through each, back to back)")
     return float(np.median(one_pass))
 
 
