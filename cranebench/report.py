@@ -277,7 +277,8 @@ def _lineage_totals(chain: list[tuple[str, dict, dict]]) -> tuple[int, float, in
 
 # -- tables ----------------------------------------------------------------------------------
 def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path) -> tuple[list[str], list[list[str]]]:
-    nominal = {e.policy: e for e in evals if e.condition == "nominal"}
+    """One row per policy of its nominal cell: the lowest evaluation seed's, as every table's (`cells`)."""
+    nominal = {e.policy: e for e in cells(evals, "nominal")}
     ref = nominal.get(reference)
     ref_energy = float(ref.records.loc[ref.records["success"], "energy_q1_q4_J"].mean()) if ref is not None else math.nan
     header = ["policy", "episodes", "success", "95% CI", "mean cycle time (s, 95% CI)", f"energy rel. to {reference}",

@@ -186,6 +186,21 @@ def test_render_writes_an_animated_gif(tmp_path):
     assert bad.exit_code == 2 and "--fps must be a positive integer, got 0" in bad.output
 
 
+def test_performance_row_is_the_lowest_seeds_cell_when_a_store_holds_two(tmp_path):
+    """A policy evaluated on two seeds (1,000 episodes of seed 0, then 500 held out on seed 1): the
+    performance table shows seed 0's cell, as the sensitivity table's first row does (it showed
+    the last one loaded, seed 1's)."""
+    from cranebench.report import load_store, performance_rows
+
+    rng = np.random.default_rng(5)
+    held_out = _store(tmp_path, "A", "nominal", [], _records(30, 20, rng, 20.0), traj=False)
+    (tmp_path / "A" / "nominal" / "seed0").rename(tmp_path / "A" / "nominal" / "seed1")
+    first = _store(tmp_path, "A", "nominal", [], _records(60, 57, rng, 20.0), traj=False)
+    header, rows = performance_rows(load_store(tmp_path), "A", tmp_path / "nopolicies")
+    assert [r[:3] for r in rows] == [["A", 60, f"{100 * first['success'].mean():.1f}%"]]
+    assert len(held_out) == 30
+
+
 def test_training_origin_and_steps_of_a_demonstration_initialized_policy(tmp_path, store):
     from cranebench.report import load_store, performance_rows, training_origins
 
