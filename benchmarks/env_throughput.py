@@ -114,16 +114,19 @@ def physics_time(env, actions: list, seed: int, native: bool) -> tuple[float, in
         spent[0] += clock() - t
         spent[1] += min(k + 1, env.physics.substeps) - first  # the substeps it stepped
         return k
-    was_native = getattr(env.physics, "native", False)
+    has_loops = hasattr(env.physics, "native")  # a package before the C loop has only Python's
+    was_native = has_loops and env.physics.native
     mujoco.mj_step = timed
-    env.physics.native = native
+    if has_loops:
+        env.physics.native = native
     if native:
         physics_module._run = timed_run
     try:
         wall = replay(env, actions, seed)
     finally:
         mujoco.mj_step = step
-        env.physics.native = was_native
+        if has_loops:
+            env.physics.native = was_native
         if run is not None:
             physics_module._run = run
     return spent[0], spent[1], wall
@@ -151,20 +154,21 @@ class Meter:
             physics.native = True
             if python_digest != digest:
                 raise SystemExit("the env's C and Python substep loops walked different trajectories")
-        env_s = replay(self.env, actions, seed)
+        if native:  # the env's replay beside one through the Python loop, in turn round by round:
+            times = {}  # the speed the C loop gives, paired against a load that drifts
+            for loop in ((False, True) if (seed // 100) % 2 == 0 else (True, False)):
+                physics.native = loop
+                times[loop] = replay(self.env, actions, seed)
+            physics.native = True
+            env_s = times[True]
+        else:
+            env_s = replay(self.env, actions, seed)
         phys_s, calls, timed_s = physics_time(self.env, actions, seed, native=False)
         out = {"env_s": env_s, "phys_s": phys_s, "timed_s": timed_s, "calls": calls, "digest": digest,
                "package": self.package, "loop": "C" if native else "Python"}
         if native:  # the C loop's own physics time: faster than the Python loop's mj_step calls
             out["native_phys_s"], out["native_calls"], out["native_timed_s"] = physics_time(self.env, actions, seed, native=True)
-            # The same replay through the Python loop, beside another through the C loop, in turn:
-            # the speed the C loop gives, paired against a load that drifts.
-            times = {}
-            for loop in ((False, True) if (seed // 100) % 2 == 0 else (True, False)):  # in turn, round by round
-                physics.native = loop
-                times[loop] = replay(self.env, actions, seed)
-            physics.native = True
-            out["paired_s"] = (times[True], times[False])
+            out["python_env_s"] = times[False]
         return out
 
 
@@ -235,7 +239,7 @@ def report(name: str, steps: int, rounds: list[dict]) -> float:
           f"{', '.join(f'{x:.2f}' for x in strict)}; the physics share of the env as shipped)")
     print(f"  the same within its timed pass   {float(np.median(one_pass)):10.2f}   (rounds: "
           f"{', '.join(f'{x:.2f}' for x in one_pass)})")
-    speedups = [python_s / c_s for c_s, python_s in (r["paired_s"] for r in rounds)]
+    speedups = [r["python_env_s"] / r["env_s"] for r in rounds]
     print(f"env steps/s, C loop / Python loop  {float(np.median(speedups)):10.2f}   (rounds: "
           f"{', '.join(f'{x:.2f}' for x in speedups)}; the same replay through each, back to back)")
     return float(np.median(one_pass))

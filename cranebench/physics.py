@@ -59,9 +59,10 @@ _OBJ_SITE = int(mujoco.mjtObj.mjOBJ_SITE)
 
 
 try:
-    from cranebench._substeps import run as _run
+    from cranebench import _substeps  # built by setup.py where a compiler is found
 except ImportError:  # not built: `CranePhysics` runs its substep loop in Python
-    _run = None
+    _substeps = None
+_run = None if _substeps is None else _substeps.run  # what `time_step` calls (the env benchmark times it)
 
 
 @functools.cache
@@ -70,9 +71,7 @@ def native_step_address() -> int | None:
     loop in C (`cranebench._substeps`), or None where that loop was not built (no C compiler at
     install) or the library is not found loaded under the bindings' folder (then the loop runs in
     Python, with the same results)."""
-    try:
-        from cranebench import _substeps  # built by setup.py where a compiler is found
-    except ImportError:
+    if _substeps is None:
         return None
     source = Path(__file__).resolve().parent / "_substeps.c"
     built = getattr(_substeps, "SOURCE_SHA256", "")
@@ -240,7 +239,7 @@ class CranePhysics:
         self.force_saturated = FORCE_SATURATION * m.actuator_forcerange[self.act_ids[:3], 1]
         self._saturated = self.force_saturated.tolist()
         self.hold_offset = self._static_offsets()
-        self._loop = self._native_loop() if self._native else None
+        self._loop = self._native_loop()
 
     @property
     def native(self) -> bool:
@@ -254,15 +253,13 @@ class CranePhysics:
         if self._pending:  # the Python loop's power not yet added: the C loop adds its own at once
             self._add_pending_work()
         self._native = bool(on)
-        self._loop = self._native_loop() if self._native else None
+        self._loop = self._native_loop()
 
     def _native_loop(self):
-        """The C loop's handle over this model and data, or None where it is not available."""
-        step = native_step_address()
+        """The C loop's handle over this model and data, or None where it is off or not available."""
+        step = native_step_address() if self._native else None
         if step is None or self.model.nu != len(ACTUATORS):
             return None
-        from cranebench import _substeps
-
         m, d = self.model, self.data
         over, under = zip(*self._speed_bounds)
         arrays = (self._force, self._velocity, self.qvel, self._ctrl, self.u, self._target, self._work)

@@ -289,9 +289,10 @@ def performance_rows(evals: list[Evaluation], reference: str, policies_dir: Path
         n, k = len(r), int(r["success"].sum())
         ok = r[r["success"]]
         energy = float(ok["energy_q1_q4_J"].mean()) if k else math.nan
-        meta = _training_meta(policies_dir / trained_name(name))
+        trained = trained_name(name)
+        meta = _training_meta(policies_dir / trained)
         steps = meta.get("steps")
-        chain = training_lineage(policies_dir, trained_name(name))
+        chain = training_lineage(policies_dir, trained)
         if steps and len(chain) > 1:  # the runs it started from trained too
             total, _, demo, complete = _lineage_totals(chain)
             steps = f"{total:,}{'' if complete else '+'} over {len(chain)} runs" + (f" + {demo:,} demo" if demo else "")
@@ -311,11 +312,12 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
     """One line per trained policy: how it started, its reward, seed and budget."""
     lines = []
     for name in names:
-        cfg_path = policies_dir / trained_name(name) / CONFIG_FILE
+        run = policies_dir / trained_name(name)
+        cfg_path = run / CONFIG_FILE
         if not cfg_path.exists():
             continue
         cfg = json.loads(cfg_path.read_text())["config"]
-        meta = _training_meta(policies_dir / trained_name(name))
+        meta = _training_meta(run)
         lesson = cfg.get("start_lesson", 0)
         n_lessons = meta.get("n_lessons")
         where = ("on the full task" if n_lessons is not None and lesson >= n_lessons - 1
@@ -477,8 +479,9 @@ def _paper_retention(policy: str, label: str) -> str:
 
 def paper_counterpart(policy: str) -> str:
     """The paper's policy that `policy` (or its recipe) is compared with (`PAPER_COUNTERPART`)."""
-    recipe = recipe_of(trained_name(policy))
-    name = recipe[0] if recipe else trained_name(policy)
+    name = trained_name(policy)
+    recipe = recipe_of(name)
+    name = recipe[0] if recipe else name
     return PAPER_COUNTERPART.get(name, name)
 
 
