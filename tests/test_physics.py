@@ -15,11 +15,15 @@ GOLDEN = Path(__file__).parent / "golden" / "scripted_nominal_v1.jsonl"
 # contact dynamics amplify the last-bit differences of another CPU or MuJoCo release. Measured on
 # the golden episodes, an AVX2-only AMD EPYC with MuJoCo 4.0.1 and 4.2.0 against the file:
 # q1-q4 energy within 6.4e-4 relative, the end pose within 1.7e-3 rad (q1) and 3.2e-4 m (q6), the
-# cycle one 20 ms time step apart. The tolerances are about three times those; a change of the
-# task's physics or logic moves the energy by percents or the outcome. The start (the log's pose)
-# comes from the seed alone and stays exact.
-GOLDEN_TOLERANCE = {"energy_q1_q4_J": {"rel": 2e-3}, "cycle_time_s": {"abs": 0.045},
-                    "end_q1": {"abs": 5e-3}, "end_q6": {"abs": 1e-3}}
+# cycle one 20 ms time step apart; with MuJoCo 3.3.4, the oldest release the package supports
+# (pyproject.toml): energy within 1.2e-3 relative, q1 within 7.2e-4 rad, q6 within 2.9e-3 m, the
+# cycle one time step apart, and the log's start position, recorded after the settled start has let
+# it come to rest on the ground, within 2.1e-9 m (exact on 4.x). The tolerances are two to three
+# times those (five for the log position); a change of the task's physics or logic moves the
+# energy by percents or the outcome.
+GOLDEN_TOLERANCE = {"energy_q1_q4_J": {"rel": 3e-3}, "cycle_time_s": {"abs": 0.045},
+                    "end_q1": {"abs": 5e-3}, "end_q6": {"abs": 6e-3},
+                    "log_x_m": {"abs": 1e-8}, "log_y_m": {"abs": 1e-8}}
 
 
 @pytest.fixture(scope="module")
