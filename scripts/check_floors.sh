@@ -9,7 +9,7 @@
 # WORK_DIR (default: a new temporary folder) receives the tree and the environment. PyTorch is
 # installed as TORCH_REQUIREMENT (default `torch==2.13.0+cpu`, the CPU build the README installs,
 # found through pip's find-links where PIP_FIND_LINKS names them) rather than at its floor, whose
-# default build on PyPI is a multi-GB CUDA one; pass e.g. `torch==2.4.0` to check the floor itself.
+# default build on PyPI is a multi-GB CUDA one; pass `torch==2.3.0` (the floor) to check the floor itself.
 # Needs python3 (3.11+), git and the package index (PyPI).
 set -euo pipefail
 
