@@ -284,12 +284,26 @@ class StdAnnealCallback(BaseCallback):
             log_std.copy_(torch.minimum(log_std, cap))
 
 
+class StopAtCallback(BaseCallback):
+    """End training at agent step `step` (mid-rollout: the weights are those of the last update
+    before it, the observation statistics those at it), whatever PPO's `total_timesteps`."""
+
+    def __init__(self, step: int):
+        super().__init__()
+        self.step = int(step)
+
+    def _on_step(self) -> bool:
+        return self.num_timesteps < self.step
+
+
 def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, name: str, total_steps: int,
                        advance_success: float, window: int, checkpoint_every: int, save: Callable[[Any, Path, dict], None],
                        evaluate: Callable[[Any, Any], bool] | None = None,
                        warmup_rollouts: int = 0, steps_per_rollout: int = 0, update_threads: int = 1,
-                       average=None, std_anneal: tuple[int, float] | None = None) -> CallbackList:
-    """The run's callbacks; `std_anneal` = (start step, final std) adds a `StdAnnealCallback`."""
+                       average=None, std_anneal: tuple[int, float] | None = None,
+                       stop_at: int | None = None) -> CallbackList:
+    """The run's callbacks; `std_anneal` = (start step, final std) adds a `StdAnnealCallback`,
+    `stop_at` a `StopAtCallback` (last, so that a checkpoint at that step is written first)."""
     callbacks = [*([AverageCallback(average)] if average is not None else []),
                  *([StdAnnealCallback(progress, std_anneal[0], total_steps, std_anneal[1])] if std_anneal else []),
                  EpisodeStatsCallback(progress), CurriculumCallback(progress, advance_success, window),
@@ -299,4 +313,6 @@ def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, 
         callbacks.append(UpdateThreadsCallback(update_threads))
     if warmup_rollouts:
         callbacks.append(ValueWarmupCallback(warmup_rollouts, steps_per_rollout))
+    if stop_at is not None:
+        callbacks.append(StopAtCallback(stop_at))
     return CallbackList(callbacks)

@@ -66,7 +66,7 @@ def demo(
 def train(
     energy: Annotated[bool, typer.Option("--energy", help="Scale the success reward inversely with q1-q4 energy.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of the run.")] = 0,
-    steps: Annotated[Optional[int], typer.Option(help="Total agent steps (40-ms decisions) \\[default: 17,500,000, the paper's budget, or the resumed run's].")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="Total agent steps (40-ms decisions), the soup stage's included \\[default: 17,500,000, the paper's budget, or the resumed run's].")] = None,
     envs: Annotated[Optional[int], typer.Option(help="Parallel environments \\[default: 16].")] = None,
     name: Annotated[Optional[str], typer.Option(help="Folder under --policies-dir (default: A, or E with --energy).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --policies-dir/NAME (--name is needed) from its checkpoint.")] = False,
@@ -82,7 +82,10 @@ def train(
     randomize: Annotated[Optional[list[str]], typer.Option("--randomize", help="Draw a perturbation parameter per episode, uniformly in a range (domain randomization): KIND.PARAM=LO:HI or KIND:PARAM=LO:HI, e.g. position-noise:radius_m=0:0.16. Repeatable. Not applied to the checkpoint evaluation.")] = None,
     tensorboard: Annotated[Optional[Path], typer.Option(help="Also write SB3's logger (PPO's losses, KL, entropy, explained variance, clip fraction) as TensorBoard events under DIR/NAME; sb3_log.csv in the run folder always has them.")] = None,
 ) -> None:
-    """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D)."""
+    """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D).
+
+    A run of more than 10M steps (`--set soup_from`) trains through the curriculum to there, then its soup stage fine-tunes those weights six ways (7.05M steps) and averages them into NAME/soup/, the run's policy; `--set soup_from=0` trains to --steps without it.
+    """
     import dataclasses
 
     from cranebench.training import (
@@ -156,6 +159,10 @@ def train(
         if backend != "local":
             raise ValueError("--backend ray applies to several seeds: pass --seeds 1,2,3")
         out = run_training(config, policies_dir=policies_dir, resume=resume, command=_command_line())
+        if config.souped:
+            from cranebench.soup import SOUP_DIR
+
+            out = out / SOUP_DIR  # the run's policy: its soup stage's average
     except RunFinished as exc:
         console.print(str(exc), markup=False, highlight=False, soft_wrap=True)
         return

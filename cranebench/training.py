@@ -179,6 +179,15 @@ class TrainConfig:
     # 1: off. A resume may set or change both while neither the old nor the new start is reached.
     std_anneal_from: float = 1.0
     std_final: float = 0.03
+    # The soup stage (`cranebench.soup`; not in the paper): at this step the run branches into six
+    # short fine-tunes of its weights there (7.05M steps in all at 16 x 512 per rollout), whose
+    # weights, averaged and aimed 8 cm deeper, are the policy in `soup/`; the steps between the
+    # stage's end and `steps` are not trained. The curriculum's learning rate still decays over
+    # `steps`, so the run to this step is the run without a soup stage to this step. A run of
+    # `steps` at or below it never branches; 0: off. From the weakest seed's 10M checkpoint (61%)
+    # the stage gave 95.4% of 1,000 episodes, where its plain run ended at 80.4% after 17.5M
+    # (reports/training-ablation/, session 24). A resume may set or change it before the run reaches it.
+    soup_from: int = 10_000_000
     # How a run executes (EXECUTION_SETTINGS: how fast, not what is trained; a resume may change
     # them). The vec env: "inline" (the envs packed into `workers` slices, the training process
     # stepping the last itself and a worker process each of the others, arrays through shared
@@ -234,6 +243,7 @@ class TrainConfig:
              f"average_from must be a fraction of the run's steps in [0, 1] (1: off), got {self.average_from}"),
             (0 <= self.std_anneal_from <= 1,
              f"std_anneal_from must be a fraction of the run's steps in [0, 1] (1: off), got {self.std_anneal_from}"),
+            (self.soup_from >= 0, f"soup_from must be a step count (0: off), got {self.soup_from}"),
             (math.isfinite(self.std_final) and self.std_final > 0,
              f"std_final must be a positive standard deviation, got {self.std_final}"),
             (self.std_anneal_from == 1 or not self.use_sde,
@@ -258,6 +268,11 @@ class TrainConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        if self.souped and self.steps < self.soup_from + self.soup_steps:
+            raise ValueError(f"steps {self.steps:,} leave no room for the soup stage after soup_from {self.soup_from:,}: "
+                             f"it trains {self.soup_steps:,} steps after it; pass --steps "
+                             f"{self.soup_from + self.soup_steps:,} or more, --set soup_from=0 to train to --steps "
+                             "without it, or a soup_from at or above --steps")
         self.perturbations()  # a bad spec is one line (PerturbationError, a ValueError) before anything runs
         self.randomized()
         if self.init in ("policy", "weights"):
@@ -277,6 +292,23 @@ class TrainConfig:
 
             if importlib.util.find_spec("tensorboard") is None:
                 raise ValueError("--tensorboard needs TensorBoard, which is not installed: pip install tensorboard")
+
+    @property
+    def souped(self) -> bool:
+        """Whether the run branches into the soup stage at `soup_from` (`cranebench.soup`)."""
+        return 0 < self.soup_from < self.steps
+
+    @property
+    def soup_steps(self) -> int:
+        """The agent steps of the soup stage's fine-tunes, all together."""
+        from cranebench.soup import stage_steps
+
+        return stage_steps(self)
+
+    @property
+    def curriculum_steps(self) -> int:
+        """The step at which the run's own training ends: `soup_from` with a soup stage, else `steps`."""
+        return self.soup_from if self.souped else self.steps
 
     def perturbations(self) -> tuple:
         """The `Perturbation`s of `perturb`, in order (presets looked up as `cranebench eval` does)."""
@@ -431,7 +463,10 @@ def run_callbacks(config: TrainConfig, run_dir: Path, state: dict,
         evaluate=evaluate if config.eval_episodes else None,
         warmup_rollouts=config.value_warmup_rollouts, steps_per_rollout=config.n_steps * config.n_envs,
         update_threads=config.update_threads, average=average,
-        std_anneal=(tail_start(config), config.std_final) if config.std_anneal_from < 1 else None)
+        std_anneal=(math.ceil(config.std_anneal_from * config.steps), config.std_final)
+        if config.std_anneal_from < 1 else None,
+        # The soup stage's branch: the run stops there, its learning rate decaying over `steps` still.
+        stop_at=config.soup_from if config.souped else None)
     return callbacks, progress
 
 
@@ -577,6 +612,9 @@ def check_resumable(run_dir: Path, steps: int) -> None:
         raise FileNotFoundError(f"no checkpoint to resume in {run_dir}")
     done = int(json.loads((run_dir / STATE_FILE).read_text())["steps"])
     meta = json.loads((run_dir / META_FILE).read_text()) if (run_dir / META_FILE).exists() else {}
+    if meta.get("finished") and meta.get("soup"):
+        raise RunFinished(f"{run_dir} is a finished run: it trained to {done:,} steps and its soup stage made "
+                          f"{run_dir / 'soup'}; nothing to do")
     if done >= steps:
         what = "a finished run" if meta.get("finished") else "a run"
         raise RunFinished(f"{run_dir} is {what} of {done:,} steps, at or beyond the {steps:,} asked; nothing to do "
@@ -591,12 +629,14 @@ EXECUTION_SETTINGS = ("vec_env", "workers", "update_threads", "device", "tensorb
 OUTPUT_SETTINGS = ("average_from",)
 # Settings that change only the updates after a step of the run (`tail_start`): a resume may change
 # them while the run is before both the old and the new start, since until then they have not acted.
-TAIL_SETTINGS = ("std_anneal_from", "std_final")
+TAIL_SETTINGS = ("std_anneal_from", "std_final", "soup_from")
 
 
 def tail_start(config: TrainConfig) -> int:
-    """The first step at which `config`'s TAIL_SETTINGS act (past `config.steps`: never)."""
-    return math.ceil(config.std_anneal_from * config.steps) if config.std_anneal_from < 1 else config.steps + 1
+    """The first step at which `config`'s TAIL_SETTINGS act (past `config.steps`: never); the soup
+    stage acts on the steps after `soup_from`."""
+    anneal = math.ceil(config.std_anneal_from * config.steps) if config.std_anneal_from < 1 else config.steps + 1
+    return min(anneal, config.soup_from + 1) if config.souped else anneal
 
 
 def tail_changes(saved: TrainConfig, config: TrainConfig, done: int) -> list[str]:
@@ -683,20 +723,20 @@ def saved_config(run_dir: Path) -> TrainConfig:
     raw["net_arch"] = tuple(raw["net_arch"])
     raw["perturb"] = tuple(raw.get("perturb", ()))
     raw["randomize"] = tuple(raw.get("randomize", ()))
+    # Runs from before the soup stage: those of more steps than its default branch trained without one.
+    raw.setdefault("soup_from", TrainConfig.soup_from if raw["steps"] <= TrainConfig.soup_from else 0)
     return TrainConfig(**raw)
 
 
 def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = False,
           command: str | None = None) -> Path:
-    """Train (or resume) a policy into `policies_dir / config.name` and return that folder.
+    """Train (or resume) a policy into `policies_dir / config.name` and return that folder: the
+    curriculum to `config.curriculum_steps`, then, with `config.souped`, the soup stage
+    (`cranebench.soup`), whose policy is the folder's `soup/`.
 
     With `resume`, the run continues from its checkpoint with its saved settings; only
-    `config.steps` (the total) is taken from `config`.
+    `config.steps` (the total) and the settings a resume may change are taken from `config`.
     """
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import VecNormalize
-
     from cranebench.env import CraneGraspEnv
 
     config.validate()
@@ -716,6 +756,7 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
         config = dataclasses.replace(saved, steps=config.steps, tensorboard=config.tensorboard or saved.tensorboard,
                                      **{k: getattr(config, k) for k in (*EXECUTION_SETTINGS, *OUTPUT_SETTINGS,
                                                                         *TAIL_SETTINGS) if k != "tensorboard"})
+        config.validate()
     else:
         if (run_dir / MODEL_FILE).exists():
             raise FileExistsError(f"{run_dir} already holds a policy; pass --resume or pick another --name")
@@ -735,6 +776,16 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
                                         "version": __version__,
                                         "perturbations": [p.spec_string() for p in config.perturbations()],
                                         "randomized": [f"{p.name}={p.low:g}:{p.high:g}" for p in config.randomized()]})
+    if int(state["steps"]) < config.curriculum_steps:
+        _train_run(config, run_dir, resume, state)
+    return _soup_stage(config, run_dir) if config.souped else run_dir
+
+
+def _train_run(config: TrainConfig, run_dir: Path, resume: bool, state: dict) -> None:
+    """`train`'s own run, from `state` (its checkpoint's, or a new run's) to `config.curriculum_steps`."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
 
     torch.set_num_threads(1)
     venv = make_vec_env(config, state["lesson"])
@@ -793,13 +844,30 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
         _write_json(run_dir / META_FILE, {
             "steps": final["steps"], "wall_time_s": final["wall_time_s"], "episodes": final["episodes"],
             "final_lesson": final["lesson"], "n_lessons": final["n_lessons"],
-            "finished": not interrupted and final["steps"] >= config.steps,
+            "finished": not interrupted and not config.souped and final["steps"] >= config.steps,
             "version": __version__, "energy": config.energy, "seed": config.seed, "init": config.init,
             "demo_samples": _demo_samples(run_dir),
         })
         venv.close()
     if interrupted:
         raise KeyboardInterrupt
+
+
+def _soup_stage(config: TrainConfig, run_dir: Path) -> Path:
+    """The soup stage of the run in `run_dir` (`cranebench.soup.run_stage`), then its metadata: the
+    steps and wall time of the run and its stages together, and the soup's folder."""
+    from cranebench.soup import SOUP_DIR, run_stage
+
+    soup = run_stage(config, run_dir)
+    meta = json.loads((run_dir / META_FILE).read_text())
+    run_steps, run_wall = meta.get("run_steps", meta["steps"]), meta.get("run_wall_time_s", meta["wall_time_s"])
+    meta.update({
+        "steps": run_steps + sum(s["steps"] for s in soup["stages"]),
+        "wall_time_s": run_wall + sum(s["wall_time_s"] for s in soup["stages"]),
+        "run_steps": run_steps, "run_wall_time_s": run_wall, "finished": True,
+        "soup": {"folder": str(run_dir / SOUP_DIR), "selected": soup["selected"], "stages": soup["stages"]},
+    })
+    _write_json(run_dir / META_FILE, meta)
     return run_dir
 
 

@@ -12,6 +12,9 @@ its steps it had trained, and that the run goes on). `--last` ships the run's la
 of its best checkpoint: for a run that trained its whole budget, the policy its command makes (the
 best checkpoint is chosen by a small evaluation, e.g. 20 episodes, which cannot tell 85% from 95%).
 `--average` ships the weights the run averaged over its tail (`average/`, `--set average_from=F`).
+A run that made a soup stage (`cranebench.soup`, the default from 10M steps) ships its soup
+(`soup/`, the policy its command makes) unless `--last` or `--average` is given, with its stages'
+logs under `soup-stages/`.
 No `cranebench` command writes `policies/`; this script is how a policy gets there.
 """
 
@@ -36,6 +39,7 @@ from cranebench.artifacts import (
     SB3_LOG_FILE,
     STATE_FILE,
 )
+from cranebench.soup import SOUP_DIR, STAGES_DIR
 
 LOGS = (CONFIG_FILE, DEMO_FILE, EVAL_FILE, AVERAGE_EVAL_FILE, SB3_LOG_FILE, LOG_FILE)
 WEIGHTS = (MODEL_FILE, NORM_FILE, STATE_FILE)
@@ -61,9 +65,16 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
     for f in LOGS:
         if (run / f).exists():
             shutil.copy2(run / f, dst / f)
-    weights = run if last else run / (AVERAGE_DIR if average else BEST_DIR)
+    souped = bool(meta.get("soup")) and not (last or average)
+    weights = run if last else run / (AVERAGE_DIR if average else SOUP_DIR if souped else BEST_DIR)
     for f in WEIGHTS:
-        shutil.copy2(weights / f, dst / f)
+        shutil.copy2(weights / f if (weights / f).exists() else run / f, dst / f)  # a soup has no checkpoint.json
+    if souped:
+        for stage in sorted((run / STAGES_DIR).iterdir()):
+            (dst / STAGES_DIR / stage.name).mkdir(parents=True)
+            for f in LOGS:
+                if (stage / f).exists():
+                    shutil.copy2(stage / f, dst / STAGES_DIR / stage.name / f)
     tie = "lower energy" if meta.get("energy") else "shorter cycle time"
     so_far = "" if meta.get("finished") else (f" trained so far (the run, of {planned:,} steps, was stopped there "
                                                 f"and goes on in {run})")
@@ -76,6 +87,12 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
                      "selected": (f"the mean of the run's weights after each of its {averaged['updates']:,} updates "
                                   f"from {averaged['first_step']:,} to {averaged['last_step']:,} steps "
                                   f"(average/){so_far}; not {best}, which chose {chosen['steps']:,} steps"),
+                     "selected_eval": {}})
+    elif souped:
+        soup = json.loads((run / SOUP_DIR / META_FILE).read_text())
+        meta.update({"planned_steps": planned, "checkpoint": "soup", "ingredients": soup["ingredients"],
+                     "selected": (f"the run's soup stage (soup/): {soup['selected']}, fine-tunes of its weights at "
+                                  f"{meta['run_steps']:,} steps; {meta['steps']:,} steps in all"),
                      "selected_eval": {}})
     elif last:
         meta.update({"run_steps": meta["steps"], "planned_steps": planned, "checkpoint": "last",

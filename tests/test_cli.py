@@ -177,7 +177,9 @@ def test_help_shows_defaults_written_in_brackets():
     text = " ".join(result.output.replace("\u2502", " ").split())
     defaults = TrainConfig()  # the help states the defaults a new run really takes
     assert result.exit_code == 0
-    assert f"Total agent steps (40-ms decisions) [default: {defaults.steps:,}, the paper's budget, or the resumed run's]" in text
+    assert (f"Total agent steps (40-ms decisions), the soup stage's included [default: {defaults.steps:,}, the paper's "
+            "budget, or the resumed run's]") in text
+    assert f"A run of more than {defaults.soup_from // 1_000_000}M steps (`--set soup_from`)" in text
     assert f"Parallel environments [default: {defaults.n_envs}]" in text
     assert f"[default: {defaults.vec_env}]" in text and f"one process each (inline: this one included) [default: {defaults.workers}]" in text
     result = runner.invoke(app, ["report", "-h"], env={"COLUMNS": "200", "TERMINAL_WIDTH": "200"})

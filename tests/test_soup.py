@@ -1,8 +1,10 @@
 """scripts/soup.py: the average of policies, each first re-expressed for one set of observation
 statistics, computes what its ingredients compute."""
 
+import csv
 import json
 import pickle
+import shutil
 from pathlib import Path
 
 import gymnasium as gym
@@ -166,3 +168,78 @@ def test_a_soup_aimed_in_yaw_is_the_soup_re_expressed_by_aim_yaw(tmp_path):
     assert alone["selected"] == f"the weights of {a}, then aimed at the log turned -4 deg"
     with pytest.raises(soup.SoupError, match="at least 2 ingredients .or 1 to aim"):
         soup.soup(tmp_path / "bad", [a])
+
+
+def _tiny_stages(monkeypatch):
+    """The soup stage in miniature: two fine-tunes, three ingredients, the recipe's own settings but
+    a checkpoint (and a one-episode evaluation that keeps `best/`) every 128 steps."""
+    import cranebench.soup as soup
+
+    monkeypatch.setattr(soup, "STAGES", (soup.Stage("tune", 256, None),
+                                         soup.Stage("full", 128, "tune/best", soup._FULL)))
+    monkeypatch.setattr(soup, "INGREDIENTS", ("tune/best", "tune", "full"))
+    monkeypatch.setattr(soup, "COMMON", tuple((k, {"eval_episodes": 1, "checkpoint_every": 128}.get(k, v))
+                                              for k, v in soup.COMMON))
+
+
+def test_the_soup_stage_branches_at_soup_from_and_averages_fine_tunes_of_that_checkpoint(tmp_path, monkeypatch):
+    from test_training import TINY
+
+    from cranebench.policies import resolve
+    from cranebench.soup import average
+    from cranebench.training import RunFinished, TrainConfig, train
+
+    _tiny_stages(monkeypatch)
+    # 64 x 2 per rollout: the branch at 192 is mid-rollout; the stages train 256 + 128 after it.
+    config = TrainConfig(name="s", steps=640, soup_from=192, **TINY)
+    assert config.souped and config.soup_steps == 384
+    run = train(config, policies_dir=tmp_path)
+    assert json.loads((run / "checkpoint.json").read_text())["steps"] == 192
+    with open(run / "sb3_log.csv") as f:
+        rates = [float(r["train/learning_rate"]) for r in csv.DictReader(f) if r.get("train/learning_rate")]
+    assert rates[-1] == pytest.approx(3e-4 * (1 - 128 / 640))  # decaying over the 640 steps, not to 0 at 192
+    stages = run / "soup-stages"
+    tune, full = (json.loads((stages / n / "config.json").read_text())["config"] for n in ("tune", "full"))
+    # Each stage starts from its parent's weights and statistics: the run's at the branch, or a stage's.
+    started = {n: json.loads((stages / n / "demonstrations.json").read_text())["policy_sha256"] for n in ("tune", "full")}
+    assert started == {"tune": resolve(str(run)).sha256, "full": resolve(str(stages / "tune" / "best")).sha256}
+    assert (tune["gamma"], tune["learning_rate"], tune["start_lesson"], tune["init"], tune["seed"], tune["soup_from"]) \
+        == (0.999, 1e-4, 41, "weights", 0, 0)
+    assert (tune["lesson_mix"], full["lesson_mix"], full["train_time_limit_s"]) == (0.3, 0.0, 0.0)
+    meta = json.loads((run / "metadata.json").read_text())
+    assert meta["finished"] and meta["run_steps"] == 192 and meta["steps"] == 192 + 256 + 128
+    soup_meta = json.loads((run / "soup" / "metadata.json").read_text())
+    assert [i["path"] for i in soup_meta["ingredients"]] == [str(stages / n) for n in ("tune/best", "tune", "full")]
+    assert soup_meta["aim_depth_m"] == 0.08
+    # The soup is the aimed average of its ingredients, nothing else.
+    average(tmp_path / "again", [stages / n for n in ("tune/best", "tune", "full")], aim_depth_m=0.08)
+    ours, again = (PPO.load(p / "model.zip").policy.state_dict() for p in (run / "soup", tmp_path / "again"))
+    for key in ours:
+        torch.testing.assert_close(ours[key], again[key], rtol=0, atol=0)
+    with pytest.raises(RunFinished, match="its soup stage made"):
+        train(config, policies_dir=tmp_path, resume=True)
+
+    # A run stopped in its soup stage resumes there: finished stages kept, the rest trained as before.
+    tune_model = (stages / "tune" / "model.zip").read_bytes()
+    shutil.rmtree(stages / "full")
+    shutil.rmtree(run / "soup")
+    (run / "metadata.json").write_text(json.dumps({k: v for k, v in meta.items() if k not in ("soup", "run_steps", "run_wall_time_s")}
+                                                  | {"steps": 192, "finished": False}))
+    train(config, policies_dir=tmp_path, resume=True)
+    assert (stages / "tune" / "model.zip").read_bytes() == tune_model
+    resumed = PPO.load(run / "soup" / "model.zip").policy.state_dict()
+    for key in ours:
+        torch.testing.assert_close(resumed[key], ours[key], rtol=0, atol=0)
+    assert json.loads((run / "metadata.json").read_text())["steps"] == 576
+
+
+def test_a_budget_too_small_for_the_soup_stage_is_one_line():
+    from typer.testing import CliRunner
+
+    from cranebench.cli import app
+    from cranebench.training import TrainConfig
+
+    assert not TrainConfig(steps=10_000_000).souped  # a run that ends at or before the branch never makes one
+    result = CliRunner().invoke(app, ["train", "--name", "x", "--steps", "12000000"])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert "leave no room for the soup stage after soup_from 10,000,000: it trains 7,045,120 steps" in result.output
