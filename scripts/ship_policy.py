@@ -1,6 +1,7 @@
 """Maintainers' step: ship a finished training run as a policy folder.
 
-    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies] [--unfinished] [--last | --average]
+    python scripts/ship_policy.py NAME [--runs checkpoints] [--to policies] [--as SHIPPED] [--unfinished]
+        [--last | --average]
 
 Copies the run's best checkpoint (`best/`: the highest deterministic success over the checkpoint
 evaluation's episodes, ties broken by the shorter cycle, or by the lower energy for an energy run)
@@ -14,7 +15,8 @@ best checkpoint is chosen by a small evaluation, e.g. 20 episodes, which cannot 
 `--average` ships the weights the run averaged over its tail (`average/`, `--set average_from=F`).
 A run that made a soup stage (`cranebench.soup`, the default from 10M steps) ships its soup
 (`soup/`, the policy its command makes) unless `--last` or `--average` is given, with its stages'
-logs under `soup-stages/`.
+logs under `soup-stages/`. `--as SHIPPED` ships the run under another name (its `config.json`, and
+so its `reproduce`, keep the run's).
 No `cranebench` command writes `policies/`; this script is how a policy gets there.
 """
 
@@ -45,8 +47,9 @@ LOGS = (CONFIG_FILE, DEMO_FILE, EVAL_FILE, AVERAGE_EVAL_FILE, SB3_LOG_FILE, LOG_
 WEIGHTS = (MODEL_FILE, NORM_FILE, STATE_FILE)
 
 
-def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool = False, average: bool = False) -> dict:
-    run, dst = runs / name, to / name
+def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool = False, average: bool = False,
+         shipped: str | None = None) -> dict:
+    run, dst = runs / name, to / (shipped or name)
     meta = json.loads((run / META_FILE).read_text())
     if not meta.get("finished") and not unfinished:
         raise SystemExit(f"{run} has not finished (metadata.json says finished: false); resume it first, "
@@ -56,7 +59,7 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
     if not meta.get("finished"):  # a run still going has written metadata.json only where it last stopped
         meta.update({"steps": state["steps"], "episodes": state["episodes"], "wall_time_s": state["wall_time_s"],
                      "final_lesson": state["lesson"]})
-    chosen = state["best_eval"]
+    chosen = state.get("best_eval", {})  # a soup is chosen by no checkpoint evaluation
     if average and not (run / AVERAGE_DIR / MODEL_FILE).exists():
         raise SystemExit(f"{run} averaged no weights (no {AVERAGE_DIR}/); it was trained without --set average_from")
     if dst.exists():
@@ -114,13 +117,14 @@ def main() -> None:
     parser.add_argument("name")
     parser.add_argument("--runs", type=Path, default=Path("checkpoints"))
     parser.add_argument("--to", type=Path, default=Path("policies"))
+    parser.add_argument("--as", dest="shipped", help="the shipped policy's name (default: the run's)")
     parser.add_argument("--unfinished", action="store_true", help="ship a stopped run's best checkpoint so far")
     which = parser.add_mutually_exclusive_group()
     which.add_argument("--last", action="store_true", help="ship the run's last weights, not its best checkpoint")
     which.add_argument("--average", action="store_true", help="ship the weights averaged over the run's tail (average/)")
     args = parser.parse_args()
-    meta = ship(args.name, args.runs, args.to, args.unfinished, args.last, args.average)
-    print(f"{args.to / args.name}: {meta['selected']}")
+    meta = ship(args.name, args.runs, args.to, args.unfinished, args.last, args.average, args.shipped)
+    print(f"{args.to / (args.shipped or args.name)}: {meta['selected']}")
 
 
 if __name__ == "__main__":

@@ -232,6 +232,16 @@ def test_the_soup_stage_branches_at_soup_from_and_averages_fine_tunes_of_that_ch
         torch.testing.assert_close(resumed[key], ours[key], rtol=0, atol=0)
     assert json.loads((run / "metadata.json").read_text())["steps"] == 576
 
+    # Shipped, the run is its soup, with the stages' logs beside the run's own.
+    meta = load_script("ship_policy").ship("s", tmp_path, tmp_path / "policies", shipped="TS")
+    shipped = tmp_path / "policies" / "TS"
+    assert (shipped / "model.zip").read_bytes() == (run / "soup" / "model.zip").read_bytes()
+    assert (meta["checkpoint"], meta["steps"], meta["run_steps"]) == ("soup", 576, 192)
+    assert [i["path"] for i in meta["ingredients"]] == [i["path"] for i in soup_meta["ingredients"]]
+    assert sorted(p.name for p in (shipped / "soup-stages").iterdir()) == ["full", "tune"]
+    assert (shipped / "soup-stages" / "tune" / "eval_log.csv").exists() and (shipped / "train_log.csv").exists()
+    assert resolve(str(shipped)).n_stack == 8
+
 
 def test_a_budget_too_small_for_the_soup_stage_is_one_line():
     from typer.testing import CliRunner
