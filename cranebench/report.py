@@ -364,7 +364,11 @@ def training_origins(policies_dir: Path, names: list[str]) -> list[str]:
         minutes = f"{meta['wall_time_s'] / 60:.0f} min" if "wall_time_s" in meta else ""
         budget = f"{meta['steps']:,} PPO steps in {minutes}" if "steps" in meta and minutes else "no metadata"
         if "run_steps" in meta:  # shipped from a checkpoint of a longer run (scripts/ship_policy.py)
-            if meta.get("checkpoint") == "last":  # scripts/ship_policy.py --last
+            if meta.get("checkpoint") == "soup":  # the run's soup stage (cranebench.soup)
+                budget = (f"the soup stage's average of {len(meta.get('ingredients', []))} fine-tunes of the run's "
+                          f"weights at {meta['run_steps']:,} steps, aimed {meta.get('aim_depth_m', 0) * 100:g} cm deeper; "
+                          f"{meta['steps']:,} PPO steps in all ({minutes})")
+            elif meta.get("checkpoint") == "last":  # scripts/ship_policy.py --last
                 budget = f"the last weights of a {meta['run_steps']:,}-step run ({minutes})"
             elif not meta.get("finished", True) and "planned_steps" in meta:
                 budget = (f"the best checkpoint at {meta['steps']:,} of the {meta['run_steps']:,} steps trained so "

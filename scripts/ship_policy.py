@@ -94,6 +94,7 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
     elif souped:
         soup = json.loads((run / SOUP_DIR / META_FILE).read_text())
         meta.update({"planned_steps": planned, "checkpoint": "soup", "ingredients": soup["ingredients"],
+                     "aim_depth_m": soup["aim_depth_m"],
                      "selected": (f"the run's soup stage (soup/): {soup['selected']}, fine-tunes of its weights at "
                                   f"{meta['run_steps']:,} steps; {meta['steps']:,} steps in all"),
                      "selected_eval": {}})

@@ -241,6 +241,11 @@ def test_the_soup_stage_branches_at_soup_from_and_averages_fine_tunes_of_that_ch
     assert sorted(p.name for p in (shipped / "soup-stages").iterdir()) == ["full", "tune"]
     assert (shipped / "soup-stages" / "tune" / "eval_log.csv").exists() and (shipped / "train_log.csv").exists()
     assert resolve(str(shipped)).n_stack == 8
+    from cranebench.report import training_origins
+
+    [origin] = training_origins(tmp_path / "policies", ["TS"])
+    assert "the soup stage's average of 3 fine-tunes of the run's weights at 192 steps, aimed 8 cm deeper; " \
+        "576 PPO steps in all" in origin
 
 
 def test_a_budget_too_small_for_the_soup_stage_is_one_line():
