@@ -860,7 +860,8 @@ def _soup_stage(config: TrainConfig, run_dir: Path) -> Path:
 
     soup = run_stage(config, run_dir)
     meta = json.loads((run_dir / META_FILE).read_text())
-    run_steps, run_wall = meta.get("run_steps", meta["steps"]), meta.get("run_wall_time_s", meta["wall_time_s"])
+    state = json.loads((run_dir / STATE_FILE).read_text())  # the run at its branch
+    run_steps, run_wall = int(state["steps"]), float(state["wall_time_s"])
     meta.update({
         "steps": run_steps + sum(s["steps"] for s in soup["stages"]),
         "wall_time_s": run_wall + sum(s["wall_time_s"] for s in soup["stages"]),
