@@ -153,8 +153,10 @@ def train(
                 from cranebench.evaluation import require_ray
 
                 require_ray()
+            from cranebench.soup import SOUP_DIR
+
             for out in train_seeds(config, seed_list, policies_dir, backend, address, _command_line()):
-                console.print(f"policy written to {out}")
+                console.print(f"policy written to {out / SOUP_DIR if config.souped else out}")
             return
         if backend != "local":
             raise ValueError("--backend ray applies to several seeds: pass --seeds 1,2,3")

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 
 from cranebench.artifacts import BEST_DIR, CONFIG_FILE, META_FILE, MODEL_FILE, NORM_FILE, STATE_FILE
 from cranebench.averaging import first_layers, re_express
-from cranebench.store import atomic_write_text
+from cranebench.store import atomic_path, atomic_write_text
 
 if TYPE_CHECKING:
     from cranebench.training import TrainConfig
@@ -93,9 +93,14 @@ def stage_steps(config: TrainConfig) -> int:
 
 def stage_config(config: TrainConfig, stage: Stage, parent: Path) -> TrainConfig:
     """`stage`'s run: `config`'s settings (its seed, envs, reward, perturbations) with the stage's."""
-    settings = dict(COMMON + stage.settings)
+    from cranebench.training import TrainConfig
+
+    # The start network is the parent's, unshifted, its own std kept unless the stage resets it.
+    settings = {"aim_depth_m": 0.0, "reset_log_std": False, "log_std_init": TrainConfig.log_std_init,
+                **dict(COMMON + stage.settings)}
+    tensorboard = str(Path(config.tensorboard) / f"{config.name}-{STAGES_DIR}") if config.tensorboard else ""
     return dataclasses.replace(config, name=stage.name, steps=stage.steps, soup_from=0, average_from=1.0,
-                               std_anneal_from=1.0, demo_policy=str(parent),
+                               std_anneal_from=1.0, demo_policy=str(parent), tensorboard=tensorboard,
                                randomize=config.randomize + stage.randomize, **settings)
 
 
@@ -114,7 +119,7 @@ def run_stage(config: TrainConfig, run_dir: Path) -> dict:
         meta = json.loads((out / META_FILE).read_text())
         stages.append({"name": stage.name, "steps": meta["steps"], "wall_time_s": meta["wall_time_s"],
                        "parent": str(parent)})
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # finish the average, or nothing
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # stop as Ctrl-C does; a resume averages again
     try:
         meta = average(run_dir / SOUP_DIR, [stages_dir / i for i in INGREDIENTS], aim_depth_m=AIM_DEPTH_M,
                        command=f"the soup stage of {run_dir} (cranebench.soup)")
@@ -191,8 +196,10 @@ def average(out: Path, ingredients: list[Path], aim_depth_m: float = 0.0, aim_ya
         aim_yaw(models[0].policy, norms[0], n_stack, math.radians(aim_yaw_deg))
 
     out.mkdir(parents=True, exist_ok=True)
-    models[0].save(out / MODEL_FILE)
-    shutil.copy2(ingredients[0] / NORM_FILE, out / NORM_FILE)
+    with atomic_path(out / MODEL_FILE) as tmp:  # whole files only, whenever it is stopped
+        models[0].save(tmp)
+    with atomic_path(out / NORM_FILE) as tmp:
+        shutil.copyfile(ingredients[0] / NORM_FILE, tmp)
     cfg = _config(ingredients[0])
     # The network's settings (n_stack, net_arch, ...) are the first ingredient's; what makes this
     # folder is the soup's command, not that ingredient's training command.

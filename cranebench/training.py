@@ -273,6 +273,15 @@ class TrainConfig:
                              f"it trains {self.soup_steps:,} steps after it; pass --steps "
                              f"{self.soup_from + self.soup_steps:,} or more, --set soup_from=0 to train to --steps "
                              "without it, or a soup_from at or above --steps")
+        if self.souped:  # the stages' own settings, checked now rather than after soup_from steps
+            from cranebench.soup import STAGES, stage_config
+
+            for stage in STAGES:
+                try:
+                    stage_config(self, stage, Path(self.name)).randomized()
+                except ValueError as exc:
+                    raise ValueError(f"the soup stage's {stage.name} fine-tune: {exc} (--set soup_from=0 trains "
+                                     "without the stage)") from None
         self.perturbations()  # a bad spec is one line (PerturbationError, a ValueError) before anything runs
         self.randomized()
         if self.init in ("policy", "weights"):
@@ -750,6 +759,10 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
         saved = saved_config(run_dir)
         state = json.loads((run_dir / STATE_FILE).read_text())
         refused = tail_changes(saved, config, int(state["steps"]))
+        from cranebench.soup import STAGES_DIR
+
+        if config.soup_from != saved.soup_from and (run_dir / STAGES_DIR).exists():
+            refused = sorted({*refused, "soup_from"})  # its stages were fine-tuned from the old branch's weights
         if refused:
             raise ValueError(f"--resume cannot change {', '.join(refused)}: the run, at {int(state['steps']):,} steps, "
                              "is past the step where they act (they may change on a resume before it)")
@@ -859,9 +872,14 @@ def _soup_stage(config: TrainConfig, run_dir: Path) -> Path:
     from cranebench.soup import SOUP_DIR, run_stage
 
     soup = run_stage(config, run_dir)
-    meta = json.loads((run_dir / META_FILE).read_text())
-    state = json.loads((run_dir / STATE_FILE).read_text())  # the run at its branch
+    # The run at its branch is its checkpoint's (metadata.json may predate it, if the run was killed there).
+    meta = json.loads((run_dir / META_FILE).read_text()) if (run_dir / META_FILE).exists() else {}
+    state = json.loads((run_dir / STATE_FILE).read_text())
     run_steps, run_wall = int(state["steps"]), float(state["wall_time_s"])
+    meta.update({
+        "episodes": state["episodes"], "final_lesson": state["lesson"], "n_lessons": state["n_lessons"],
+        "version": __version__, "energy": config.energy, "seed": config.seed, "init": config.init,
+        "demo_samples": _demo_samples(run_dir)})
     meta.update({
         "steps": run_steps + sum(s["steps"] for s in soup["stages"]),
         "wall_time_s": run_wall + sum(s["wall_time_s"] for s in soup["stages"]),
@@ -1009,7 +1027,11 @@ def _clone_demonstrator(config: TrainConfig, model, venv, lesson: int, run_dir: 
 
 def train_or_resume(config: TrainConfig, policies_dir: Path = RUNS_DIR, command: str | None = None) -> Path:
     """Train `config`, or continue it from its checkpoint if one exists (a retried task resumes)."""
-    resume = (Path(policies_dir) / config.name / STATE_FILE).exists()
+    run_dir = Path(policies_dir) / config.name
+    resume = (run_dir / STATE_FILE).exists()
+    if resume:  # the run's own tail settings (a run from before `soup_from` existed has its own)
+        saved = saved_config(run_dir)
+        config = dataclasses.replace(config, **{k: getattr(saved, k) for k in TAIL_SETTINGS})
     try:
         return train(config, policies_dir=policies_dir, resume=resume, command=command)
     except RunFinished:  # already done: nothing to train, nothing written

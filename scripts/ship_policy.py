@@ -71,7 +71,11 @@ def ship(name: str, runs: Path, to: Path, unfinished: bool = False, last: bool =
     souped = bool(meta.get("soup")) and not (last or average)
     weights = run if last else run / (AVERAGE_DIR if average else SOUP_DIR if souped else BEST_DIR)
     for f in WEIGHTS:
-        shutil.copy2(weights / f if (weights / f).exists() else run / f, dst / f)  # a soup has no checkpoint.json
+        if (weights / f).exists():  # a soup has no checkpoint.json: no checkpoint of the run is its state
+            shutil.copy2(weights / f, dst / f)
+    if "run_steps" in meta and not souped:  # a soup run's --last or --average: its own run, not its stages
+        meta.update({"steps": meta["run_steps"], "wall_time_s": meta["run_wall_time_s"]})
+        meta.pop("soup")
     if souped:
         for stage in sorted((run / STAGES_DIR).iterdir()):
             (dst / STAGES_DIR / stage.name).mkdir(parents=True)

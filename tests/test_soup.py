@@ -2,6 +2,7 @@
 statistics, computes what its ingredients compute."""
 
 import csv
+import dataclasses
 import json
 import pickle
 import shutil
@@ -198,6 +199,12 @@ def test_the_soup_stage_branches_at_soup_from_and_averages_fine_tunes_of_that_ch
     with open(run / "sb3_log.csv") as f:
         rates = [float(r["train/learning_rate"]) for r in csv.DictReader(f) if r.get("train/learning_rate")]
     assert rates[-1] == pytest.approx(3e-4 * (1 - 128 / 640))  # decaying over the 640 steps, not to 0 at 192
+    # To the branch, the run is the run without a soup stage: the same update on the same rollout.
+    plain = train(dataclasses.replace(config, name="plain", soup_from=0), policies_dir=tmp_path)
+    with open(plain / "sb3_log.csv") as f, open(run / "sb3_log.csv") as g:
+        first, ours = next(csv.DictReader(f)), next(csv.DictReader(g))
+    update = [k for k in first if k.startswith("train/")]  # losses, KL, clip fraction, std, learning rate
+    assert len(update) >= 8 and {k: first[k] for k in update} == {k: ours[k] for k in update}
     stages = run / "soup-stages"
     tune, full = (json.loads((stages / n / "config.json").read_text())["config"] for n in ("tune", "full"))
     # Each stage starts from its parent's weights and statistics: the run's at the branch, or a stage's.
@@ -225,6 +232,8 @@ def test_the_soup_stage_branches_at_soup_from_and_averages_fine_tunes_of_that_ch
     shutil.rmtree(run / "soup")
     (run / "metadata.json").write_text(json.dumps({k: v for k, v in meta.items() if k not in ("soup", "run_steps", "run_wall_time_s")}
                                                   | {"steps": 192, "finished": False}))
+    with pytest.raises(ValueError, match="cannot change soup_from"):  # its stages started from the old branch
+        train(dataclasses.replace(config, soup_from=128), policies_dir=tmp_path, resume=True)
     train(config, policies_dir=tmp_path, resume=True)
     assert (stages / "tune" / "model.zip").read_bytes() == tune_model
     resumed = PPO.load(run / "soup" / "model.zip").policy.state_dict()
@@ -248,13 +257,18 @@ def test_the_soup_stage_branches_at_soup_from_and_averages_fine_tunes_of_that_ch
         "576 PPO steps in all" in origin
 
 
-def test_a_budget_too_small_for_the_soup_stage_is_one_line():
+def test_a_budget_too_small_for_the_soup_stage_is_one_line(tmp_path):
     from typer.testing import CliRunner
 
     from cranebench.cli import app
     from cranebench.training import TrainConfig
 
     assert not TrainConfig(steps=10_000_000).souped  # a run that ends at or before the branch never makes one
-    result = CliRunner().invoke(app, ["train", "--name", "x", "--steps", "12000000"])
+    result = CliRunner().invoke(app, ["train", "--name", "x", "--steps", "12000000", "--policies-dir", str(tmp_path)])
     assert result.exit_code == 2 and "Traceback" not in result.output
     assert "leave no room for the soup stage after soup_from 10,000,000: it trains 7,045,120 steps" in result.output
+    # A stage's settings that cannot hold are refused before the run, not after its 10M steps.
+    result = CliRunner().invoke(app, ["train", "--name", "x", "--randomize", "orientation-noise:yaw_deg=0:5",
+                                      "--policies-dir", str(tmp_path)])
+    assert result.exit_code == 2 and "the soup stage's full-quiet-yaw fine-tune" in result.output
+    assert list(tmp_path.iterdir()) == []
