@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The paper-grade report's store, every cell of it, then the report (written by the suite, last): the commands its section 11
-# lists, in one place (maintainers' step; about 2.5 h of two cores on the 2-core machine of the
-# README's "Measured here").
+# The paper-grade report's store, every cell of it, then the report (written by the suite, last):
+# the commands its section 11 lists, in one place (maintainers' step; about 2.5 h of two cores on
+# the 2-core machine of the README's "Measured here").
 #
 #   scripts/paper_grade.sh [RESULTS] [OUT]
 #
