@@ -37,6 +37,7 @@ class RunProgress:
         self.returns = deque(maxlen=100)
         self.energies = deque(maxlen=100)
         self.anneal_std0 = state.get("anneal_std0")  # each action dimension's std where annealing began
+        self.last_lesson_step = state.get("last_lesson_step")  # the step at which the last lesson was reached
 
     def rate_of(self, reason: str) -> float:
         return float(np.mean([r == reason for r in self.reasons])) if self.reasons else 0.0
@@ -51,6 +52,7 @@ class RunProgress:
             "mean_energy_J": float(np.mean(self.energies)) if self.energies else 0.0,
             **({"best_eval": self.saved["best_eval"]} if "best_eval" in self.saved else {}),
             **({"anneal_std0": self.anneal_std0} if self.anneal_std0 is not None else {}),
+            **({"last_lesson_step": self.last_lesson_step} if self.last_lesson_step is not None else {}),
         }
 
 
@@ -108,6 +110,8 @@ class CurriculumCallback(BaseCallback):
             if passed and p.lesson < p.n_lessons - 1:
                 p.lesson += 1
                 self.training_env.env_method("set_lesson", p.lesson)
+                if p.lesson == p.n_lessons - 1:
+                    p.last_lesson_step = int(self.num_timesteps)
         return True
 
 
@@ -284,16 +288,17 @@ class StdAnnealCallback(BaseCallback):
             log_std.copy_(torch.minimum(log_std, cap))
 
 
-class StopAtCallback(BaseCallback):
-    """End training at agent step `step` (mid-rollout: the weights are those of the last update
-    before it, the observation statistics those at it), whatever PPO's `total_timesteps`."""
+class BranchCallback(BaseCallback):
+    """End training at the first agent step at which `due(step, step the last lesson was reached)`
+    (mid-rollout: the weights are those of the last update before it, the observation statistics
+    those at it), whatever PPO's `total_timesteps`."""
 
-    def __init__(self, step: int):
+    def __init__(self, progress: RunProgress, due: Callable[[int, int | None], bool]):
         super().__init__()
-        self.step = int(step)
+        self.progress, self.due = progress, due
 
     def _on_step(self) -> bool:
-        return self.num_timesteps < self.step
+        return not self.due(int(self.num_timesteps), self.progress.last_lesson_step)
 
 
 def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, name: str, total_steps: int,
@@ -301,9 +306,9 @@ def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, 
                        evaluate: Callable[[Any, Any], bool] | None = None,
                        warmup_rollouts: int = 0, steps_per_rollout: int = 0, update_threads: int = 1,
                        average=None, std_anneal: tuple[int, float] | None = None,
-                       stop_at: int | None = None) -> CallbackList:
+                       branch: Callable[[int, int | None], bool] | None = None) -> CallbackList:
     """The run's callbacks; `std_anneal` = (start step, final std) adds a `StdAnnealCallback`,
-    `stop_at` a `StopAtCallback` (last, so that a checkpoint at that step is written first)."""
+    `branch` a `BranchCallback` (last, so that a checkpoint at that step is written first)."""
     callbacks = [*([AverageCallback(average)] if average is not None else []),
                  *([StdAnnealCallback(progress, std_anneal[0], total_steps, std_anneal[1])] if std_anneal else []),
                  EpisodeStatsCallback(progress), CurriculumCallback(progress, advance_success, window),
@@ -313,6 +318,6 @@ def training_callbacks(progress: RunProgress, *, run_dir: Path, log_path: Path, 
         callbacks.append(UpdateThreadsCallback(update_threads))
     if warmup_rollouts:
         callbacks.append(ValueWarmupCallback(warmup_rollouts, steps_per_rollout))
-    if stop_at is not None:
-        callbacks.append(StopAtCallback(stop_at))
+    if branch is not None:
+        callbacks.append(BranchCallback(progress, branch))
     return CallbackList(callbacks)

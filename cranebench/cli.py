@@ -84,7 +84,7 @@ def train(
 ) -> None:
     """Train a PPO policy with the paper's curriculum and settings (sec. III-C, III-D).
 
-    A run of more than 10M steps (`--set soup_from`) trains through the curriculum to there, then its soup stage fine-tunes those weights six ways (7.05M steps) and averages them into NAME/soup/, the run's policy; `--set soup_from=0` trains to --steps without it.
+    A run of more than 10M steps (`--set soup_from`) trains through the curriculum to there, and on until it has trained 1M steps on the last lesson (`--set soup_settle`), then its soup stage fine-tunes those weights six ways (7.05M steps) and averages them into NAME/soup/, the run's policy; `--set soup_from=0` trains to --steps without it.
     """
     import dataclasses
 

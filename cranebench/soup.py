@@ -2,8 +2,9 @@
 Wortsman et al., ICML 2022) and the average aimed deeper.
 
 `cranebench train`'s from-scratch recipe trains through the curriculum to `TrainConfig.soup_from`
-steps (10M of the paper's 17.5M), then branches: the six fine-tunes of `STAGES` start from the
-weights at that step (each a run of its own under `RUN/soup-stages/`, resumable as any run), and
+steps (10M of the paper's 17.5M), and on until it has trained `TrainConfig.soup_settle` steps on the
+curriculum's last lesson, then branches: the six fine-tunes of `STAGES` start from the weights at
+that step (each a run of its own under `RUN/soup-stages/`, resumable as any run), and
 `INGREDIENTS`, eight of their weights, are averaged into `RUN/soup/`, a policy folder aimed
 `AIM_DEPTH_M` deeper. Not in the paper. Why each stage (reports/training-ablation/, sessions 15-24):
 the curriculum's own end is 80-94% deterministic success over five seeds; a discount of 0.999,

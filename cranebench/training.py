@@ -188,6 +188,12 @@ class TrainConfig:
     # the stage gave 95.4% of 1,000 episodes, where its plain run ended at 80.4% after 17.5M
     # (reports/training-ablation/, session 24). A resume may set or change it before the run reaches it.
     soup_from: int = 10_000_000
+    # The branch waits, past `soup_from`, until the run has trained this many steps on the curriculum's
+    # last lesson, the full task (a run that reaches `steps` first branches there); 0: at `soup_from`
+    # whatever the lesson. Seeds 3-5 were on it 4.4-7.6M steps at 10M, where seed 1 had not reached
+    # it and its stage gave 29.4% of 1,000 episodes (reports/training-ablation/, sessions 28-29).
+    # The stage then ends past `steps`. Like `soup_from`, a resume may change it before `soup_from`.
+    soup_settle: int = 1_000_000
     # How a run executes (EXECUTION_SETTINGS: how fast, not what is trained; a resume may change
     # them). The vec env: "inline" (the envs packed into `workers` slices, the training process
     # stepping the last itself and a worker process each of the others, arrays through shared
@@ -244,6 +250,8 @@ class TrainConfig:
             (0 <= self.std_anneal_from <= 1,
              f"std_anneal_from must be a fraction of the run's steps in [0, 1] (1: off), got {self.std_anneal_from}"),
             (self.soup_from >= 0, f"soup_from must be a step count (0: off), got {self.soup_from}"),
+            (self.soup_settle >= 0,
+             f"soup_settle must be a step count (0: branch at soup_from), got {self.soup_settle}"),
             (math.isfinite(self.std_final) and self.std_final > 0,
              f"std_final must be a positive standard deviation, got {self.std_final}"),
             (self.std_anneal_from == 1 or not self.use_sde,
@@ -314,10 +322,15 @@ class TrainConfig:
 
         return stage_steps(self)
 
-    @property
-    def curriculum_steps(self) -> int:
-        """The step at which the run's own training ends: `soup_from` with a soup stage, else `steps`."""
-        return self.soup_from if self.souped else self.steps
+    def branch_due(self, steps: int, last_lesson_step: int | None) -> bool:
+        """Whether a run at agent step `steps` has ended its own training: with a soup stage, when it
+        is past `soup_from` and has trained `soup_settle` steps on the last lesson since it reached
+        it at `last_lesson_step` (None: not yet), or has reached `steps`; without one, at `steps`."""
+        if steps >= self.steps:
+            return True
+        if not self.souped or steps < self.soup_from:
+            return False
+        return self.soup_settle == 0 or (last_lesson_step is not None and steps - last_lesson_step >= self.soup_settle)
 
     def perturbations(self) -> tuple:
         """The `Perturbation`s of `perturb`, in order (presets looked up as `cranebench eval` does)."""
@@ -475,7 +488,7 @@ def run_callbacks(config: TrainConfig, run_dir: Path, state: dict,
         std_anneal=(math.ceil(config.std_anneal_from * config.steps), config.std_final)
         if config.std_anneal_from < 1 else None,
         # The soup stage's branch: the run stops there, its learning rate decaying over `steps` still.
-        stop_at=config.soup_from if config.souped else None)
+        branch=config.branch_due if config.souped else None)
     return callbacks, progress
 
 
@@ -638,7 +651,7 @@ EXECUTION_SETTINGS = ("vec_env", "workers", "update_threads", "device", "tensorb
 OUTPUT_SETTINGS = ("average_from",)
 # Settings that change only the updates after a step of the run (`tail_start`): a resume may change
 # them while the run is before both the old and the new start, since until then they have not acted.
-TAIL_SETTINGS = ("std_anneal_from", "std_final", "soup_from")
+TAIL_SETTINGS = ("std_anneal_from", "std_final", "soup_from", "soup_settle")
 
 
 def tail_start(config: TrainConfig) -> int:
@@ -723,6 +736,17 @@ def reproduce_command(config: TrainConfig, policies_dir: Path | str = "checkpoin
     return " ".join(shlex.quote(p) for p in parts)
 
 
+def first_step_at_lesson(log_path: Path, lesson: int, default: int) -> int:
+    """The agent step at the end of the first rollout that `log_path` (a run's train_log.csv, from
+    before checkpoints recorded the step of the last lesson) logs at `lesson`; `default` if none."""
+    if Path(log_path).exists():
+        with open(log_path, newline="") as f:
+            for row in csv.DictReader(f):
+                if int(row["lesson"]) == lesson:
+                    return int(row["steps"])
+    return default
+
+
 def saved_config(run_dir: Path) -> TrainConfig:
     """The configuration a run in `run_dir` was started with."""
     path = Path(run_dir) / CONFIG_FILE
@@ -734,13 +758,16 @@ def saved_config(run_dir: Path) -> TrainConfig:
     raw["randomize"] = tuple(raw.get("randomize", ()))
     # Runs from before the soup stage: those of more steps than its default branch trained without one.
     raw.setdefault("soup_from", TrainConfig.soup_from if raw["steps"] <= TrainConfig.soup_from else 0)
-    return TrainConfig(**raw)
+    config = TrainConfig(**raw)
+    if "soup_settle" not in raw and config.souped:  # runs from before it branched at soup_from, whatever the lesson
+        config = dataclasses.replace(config, soup_settle=0)
+    return config
 
 
 def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = False,
           command: str | None = None) -> Path:
     """Train (or resume) a policy into `policies_dir / config.name` and return that folder: the
-    curriculum to `config.curriculum_steps`, then, with `config.souped`, the soup stage
+    curriculum to where `config.branch_due`, then, with `config.souped`, the soup stage
     (`cranebench.soup`), whose policy is the folder's `soup/`.
 
     With `resume`, the run continues from its checkpoint with its saved settings; only
@@ -758,6 +785,8 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
         command = old.get("command", command)
         saved = saved_config(run_dir)
         state = json.loads((run_dir / STATE_FILE).read_text())
+        if "last_lesson_step" not in state and state["lesson"] == state["n_lessons"] - 1:
+            state["last_lesson_step"] = first_step_at_lesson(run_dir / LOG_FILE, state["lesson"], int(state["steps"]))
         refused = tail_changes(saved, config, int(state["steps"]))
         from cranebench.soup import STAGES_DIR
 
@@ -777,7 +806,8 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
         probe = CraneGraspEnv(**config.env_kwargs())
         lessons = probe.lessons
         state = {"steps": 0, "episodes": 0, "lesson": config.start_lesson, "n_lessons": len(lessons),
-                 "plane_heights": [l.plane_height_m for l in lessons], "wall_time_s": 0.0}
+                 "plane_heights": [l.plane_height_m for l in lessons], "wall_time_s": 0.0,
+                 **({"last_lesson_step": 0} if config.start_lesson == len(lessons) - 1 else {})}
         with open(run_dir / LOG_FILE, "w", newline="") as f:
             csv.writer(f).writerow(LOG_COLUMNS)
         if config.eval_episodes:
@@ -789,13 +819,13 @@ def train(config: TrainConfig, policies_dir: Path = RUNS_DIR, resume: bool = Fal
                                         "version": __version__,
                                         "perturbations": [p.spec_string() for p in config.perturbations()],
                                         "randomized": [f"{p.name}={p.low:g}:{p.high:g}" for p in config.randomized()]})
-    if int(state["steps"]) < config.curriculum_steps:
+    if not config.branch_due(int(state["steps"]), state.get("last_lesson_step")):
         _train_run(config, run_dir, resume, state)
     return _soup_stage(config, run_dir) if config.souped else run_dir
 
 
 def _train_run(config: TrainConfig, run_dir: Path, resume: bool, state: dict) -> None:
-    """`train`'s own run, from `state` (its checkpoint's, or a new run's) to `config.curriculum_steps`."""
+    """`train`'s own run, from `state` (its checkpoint's, or a new run's) to where `config.branch_due`."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize

@@ -192,7 +192,7 @@ def test_the_soup_stage_branches_at_soup_from_and_averages_fine_tunes_of_that_ch
 
     _tiny_stages(monkeypatch)
     # 64 x 2 per rollout: the branch at 192 is mid-rollout; the stages train 256 + 128 after it.
-    config = TrainConfig(name="s", steps=640, soup_from=192, **TINY)
+    config = TrainConfig(name="s", steps=640, soup_from=192, soup_settle=0, **TINY)
     assert config.souped and config.soup_steps == 384
     run = train(config, policies_dir=tmp_path)
     assert json.loads((run / "checkpoint.json").read_text())["steps"] == 192
@@ -255,6 +255,72 @@ def test_the_soup_stage_branches_at_soup_from_and_averages_fine_tunes_of_that_ch
     [origin] = training_origins(tmp_path / "policies", ["TS"])
     assert "the soup stage's average of 3 fine-tunes of the run's weights at 192 steps, aimed 8 cm deeper; " \
         "576 PPO steps in all" in origin
+
+
+def test_the_branch_waits_past_soup_from_for_steps_on_the_last_lesson():
+    from cranebench.training import TrainConfig
+
+    config = TrainConfig(steps=17_500_000, soup_from=10_000_000, soup_settle=1_000_000)
+    assert not config.branch_due(9_999_999, 0)  # before soup_from, whatever the lesson
+    assert config.branch_due(10_000_000, 5_600_000)  # on the full task since 5.6M: at soup_from
+    assert not config.branch_due(10_000_000, None) and not config.branch_due(10_900_000, 10_200_000)
+    assert config.branch_due(11_200_000, 10_200_000)  # reached at 10.2M: 1M steps on it
+    assert config.branch_due(17_500_000, None)  # never reached: at the run's end
+    assert dataclasses.replace(config, soup_settle=0).branch_due(10_000_000, None)
+    assert not dataclasses.replace(config, soup_from=0).branch_due(12_000_000, 0)  # no stage: to steps
+
+
+def test_a_curriculum_that_reaches_its_last_lesson_records_the_step():
+    from cranebench.callbacks import CurriculumCallback, RunProgress
+
+    class Envs:
+        def env_method(self, name, lesson):
+            self.lesson = lesson
+
+    class Model:
+        envs = Envs()
+
+        def get_env(self):
+            return self.envs
+
+    state = {"steps": 0, "episodes": 0, "lesson": 39, "n_lessons": 42, "plane_heights": [0.0] * 42, "wall_time_s": 0.0}
+    progress = RunProgress(state)
+    callback = CurriculumCallback(progress, advance_success=0.5, window=2)
+    callback.model = Model()
+    reached = []
+    for step, lesson in ((100, 39), (200, 39), (300, 40), (400, 40), (500, 41), (600, 41)):
+        callback.num_timesteps = step
+        callback.locals = {"dones": [True], "infos": [{"lesson": lesson, "success": True}]}
+        callback._on_step()
+        reached.append(progress.last_lesson_step)
+    assert reached == [None, None, None, 400, 400, 400]  # lesson 40 at 200, the last (41) at 400
+    assert progress.lesson == 41 and callback.training_env.lesson == 41
+    assert progress.state()["last_lesson_step"] == 400 and RunProgress(progress.state()).last_lesson_step == 400
+
+
+def test_a_run_branches_once_it_has_trained_soup_settle_steps_on_the_last_lesson(tmp_path, monkeypatch):
+    from test_training import TINY
+
+    import cranebench.training as training
+    from cranebench.training import TrainConfig, train
+
+    _tiny_stages(monkeypatch)
+    monkeypatch.setattr(training, "_soup_stage", lambda config, run_dir: run_dir)  # the run's own part only
+    # On the last lesson from step 0 and branching at soup_from (64, mid-rollout: 64 x 2 per rollout).
+    config = TrainConfig(name="w", steps=640, soup_from=64, soup_settle=0, start_lesson=41, **TINY)
+    run = train(config, policies_dir=tmp_path)
+    state = json.loads((run / "checkpoint.json").read_text())
+    assert (state["steps"], state["last_lesson_step"]) == (64, 0)
+    # A resume before soup_from's step acts may make the branch wait: for 192 steps on the last lesson,
+    # for a checkpoint that lacks the step of reaching it, from its first row there in train_log.csv
+    # (none: from the checkpoint's step, 64).
+    (run / "checkpoint.json").write_text(json.dumps({k: v for k, v in state.items() if k != "last_lesson_step"}))
+    train(dataclasses.replace(config, soup_settle=192), policies_dir=tmp_path, resume=True)
+    state = json.loads((run / "checkpoint.json").read_text())
+    assert (state["steps"], state["last_lesson_step"], state["lesson"]) == (64 + 192, 64, 41)
+    assert json.loads((run / "config.json").read_text())["config"]["soup_settle"] == 192
+    with pytest.raises(ValueError, match="cannot change soup_settle"):  # past the branch: it has acted
+        train(dataclasses.replace(config, soup_settle=320), policies_dir=tmp_path, resume=True)
 
 
 def test_a_budget_too_small_for_the_soup_stage_is_one_line(tmp_path):
