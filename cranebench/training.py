@@ -637,7 +637,9 @@ def check_resumable(run_dir: Path, steps: int) -> None:
     if meta.get("finished") and meta.get("soup"):
         raise RunFinished(f"{run_dir} is a finished run: it trained to {done:,} steps and its soup stage made "
                           f"{run_dir / 'soup'}; nothing to do")
-    if done >= steps:
+    # A run that reached `steps` before its branch was due branched there: its soup stage is still to do.
+    branched_at_end = (run_dir / CONFIG_FILE).exists() and saved_config(run_dir).souped and not meta.get("soup")
+    if done >= steps and not branched_at_end:
         what = "a finished run" if meta.get("finished") else "a run"
         raise RunFinished(f"{run_dir} is {what} of {done:,} steps, at or beyond the {steps:,} asked; nothing to do "
                           f"(pass --steps above {done:,} to train it further)")

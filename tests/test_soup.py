@@ -323,6 +323,30 @@ def test_a_run_branches_once_it_has_trained_soup_settle_steps_on_the_last_lesson
         train(dataclasses.replace(config, soup_settle=320), policies_dir=tmp_path, resume=True)
 
 
+def test_a_run_that_never_settles_on_the_last_lesson_branches_at_its_end_and_resumes_into_its_stage(tmp_path,
+                                                                                                   monkeypatch):
+    from test_training import TINY
+
+    import cranebench.training as training
+    from cranebench.training import TrainConfig, train
+
+    _tiny_stages(monkeypatch)
+    stages = []
+
+    def stage(config, run_dir):
+        stages.append(json.loads((run_dir / "checkpoint.json").read_text())["steps"])
+        if len(stages) == 1:
+            raise KeyboardInterrupt  # stopped in its stage
+        return run_dir
+
+    monkeypatch.setattr(training, "_soup_stage", stage)
+    config = TrainConfig(name="n", steps=640, soup_from=64, soup_settle=100_000, **TINY)  # from lesson 0
+    with pytest.raises(KeyboardInterrupt):
+        train(config, policies_dir=tmp_path)
+    train(config, policies_dir=tmp_path, resume=True)  # not "nothing to do": the stage is
+    assert stages == [640, 640]
+
+
 def test_a_budget_too_small_for_the_soup_stage_is_one_line(tmp_path):
     from typer.testing import CliRunner
 
