@@ -876,25 +876,33 @@ def _train_run(config: TrainConfig, run_dir: Path, resume: bool, state: dict) ->
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        final = progress.state() if getattr(callback, "model", None) is not None else state
-        if model.logger.name_to_value:  # the last update's losses, recorded after the last dump
-            model.logger.record("time/total_timesteps", model.num_timesteps)
-            model.logger.dump(model.num_timesteps)
-        model.logger.close()
-        save_checkpoint(model, run_dir, final)
-        if average is not None:
-            average.add(model.policy.state_dict(), venv.obs_rms, venv.epsilon, model.num_timesteps, model._n_updates)
-            save_average(model, run_dir, final, average)
-        _write_json(run_dir / META_FILE, {
-            "steps": final["steps"], "wall_time_s": final["wall_time_s"], "episodes": final["episodes"],
-            "final_lesson": final["lesson"], "n_lessons": final["n_lessons"],
-            "finished": not interrupted and not config.souped and final["steps"] >= config.steps,
-            "version": __version__, "energy": config.energy, "seed": config.seed, "init": config.init,
-            "demo_samples": _demo_samples(run_dir),
-        })
-        venv.close()
-    if interrupted:
+        # The last checkpoint is written whole: a SIGTERM or Ctrl-C while it is written (a second one,
+        # or a scheduler's repeat) is held until it is, then stops the run as the first would.
+        held = []
+        signal.signal(signal.SIGTERM, lambda signum, frame: held.append(signum))
+        previous_int = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+        try:
+            final = progress.state() if getattr(callback, "model", None) is not None else state
+            if model.logger.name_to_value:  # the last update's losses, recorded after the last dump
+                model.logger.record("time/total_timesteps", model.num_timesteps)
+                model.logger.dump(model.num_timesteps)
+            model.logger.close()
+            save_checkpoint(model, run_dir, final)
+            if average is not None:
+                average.add(model.policy.state_dict(), venv.obs_rms, venv.epsilon, model.num_timesteps, model._n_updates)
+                save_average(model, run_dir, final, average)
+            _write_json(run_dir / META_FILE, {
+                "steps": final["steps"], "wall_time_s": final["wall_time_s"], "episodes": final["episodes"],
+                "final_lesson": final["lesson"], "n_lessons": final["n_lessons"],
+                "finished": not interrupted and not config.souped and final["steps"] >= config.steps,
+                "version": __version__, "energy": config.energy, "seed": config.seed, "init": config.init,
+                "demo_samples": _demo_samples(run_dir),
+            })
+            venv.close()
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+            signal.signal(signal.SIGINT, previous_int)
+    if interrupted or held:
         raise KeyboardInterrupt
 
 

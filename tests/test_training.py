@@ -483,3 +483,39 @@ def test_the_lean_rollout_forward_is_sb3s_forward_bit_for_bit():
     # Anything but a plain Gaussian policy keeps SB3's own forward.
     sde = ActorCriticPolicy(env.observation_space, env.action_space, lambda _: 1e-4, net_arch=[8], use_sde=True)
     assert not lean_rollout_forward(sde) and "forward" not in vars(sde)
+
+
+def test_a_second_signal_while_the_last_checkpoint_is_written_does_not_lose_it(tmp_path, monkeypatch):
+    """A SIGTERM stops a run with a checkpoint; a Ctrl-C (or a scheduler's second SIGTERM) that
+    arrives while that checkpoint is being written waits for it instead of leaving the run with none."""
+    import signal
+
+    import cranebench.training as training
+
+    calls = {"steps": 0}
+    real_step, real_save = CraneGraspEnv.step, training.save_checkpoint
+
+    def step(self, action):
+        calls["steps"] += 1
+        if calls["steps"] == 300:  # mid-run, before any periodic checkpoint
+            signal.raise_signal(signal.SIGTERM)
+        return real_step(self, action)
+
+    def save(model, run_dir, state):
+        signal.raise_signal(signal.SIGINT)  # the second signal, during the last checkpoint's write
+        real_save(model, run_dir, state)
+
+    monkeypatch.setattr(CraneGraspEnv, "step", step)
+    monkeypatch.setattr(training, "save_checkpoint", save)
+    config = TrainConfig(name="held", steps=2048, **{**TINY, "checkpoint_every": 100_000})
+    with pytest.raises(KeyboardInterrupt):
+        train(config, policies_dir=tmp_path)
+    run = tmp_path / "held"
+    state = json.loads((run / "checkpoint.json").read_text())
+    assert 128 <= state["steps"] < 2048  # the rollouts trained before the SIGTERM
+    assert (run / "model.zip").is_file() and not (run / "model.zip.tmp").exists()
+    assert not json.loads((run / "metadata.json").read_text())["finished"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are the caller's again
+    monkeypatch.undo()
+    train(config, policies_dir=tmp_path, resume=True)  # and the run resumes from it to its end
+    assert json.loads((run / "checkpoint.json").read_text())["steps"] >= 2048
