@@ -5,7 +5,7 @@ run that stays on a lesson (`reports/training-ablation/`, session 30).
 
 It builds the training env of the run's `config.json` for that lesson (its shaping, failure charges
 and training time limit, as `cranebench train` builds it, one env), acts with actions sampled from
-the policy's Gaussian as PPO's rollouts do, and prints for each way an episode ends (success,
+the policy's Gaussian (`POLICY+sampled`, seeded by the episode), and prints for each way an episode ends (success,
 force limit, bunk collision, timeout, ...) its count, mean length in decisions and mean return, and
 for the force-limit endings which boom joint stood at which end of its range. `--config-from`
 takes the env from another run's config (a policy folder without one of its own)."""
@@ -13,12 +13,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import pickle
 import sys
 from collections import Counter, defaultdict
 from pathlib import Path
-
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -32,39 +29,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config-from", type=Path, default=None, help="the run whose config.json builds the env")
     args = parser.parse_args(argv)
 
-    import torch
-
-    from cranebench.policies import _load_sb3_policy
+    from cranebench.env import CraneGraspEnv
+    from cranebench.policies import BatchActor, PolicyError, resolve
     from cranebench.training import make_vec_env, saved_config
 
-    torch.set_num_threads(1)
     config_dir = args.config_from or args.run
     if not (config_dir / "config.json").is_file():
         parser.exit(2, f"error: {config_dir} has no config.json; pass --config-from RUN (the run it came from)\n")
     config = saved_config(config_dir)
-    n_lessons = 42
+    n_lessons = len(CraneGraspEnv(**config.env_kwargs()).lessons)
     if not 0 <= args.lesson < n_lessons:
         parser.exit(2, f"error: --lesson must be 0..{n_lessons - 1}, got {args.lesson}\n")
     if args.episodes < 1:
         parser.exit(2, f"error: --episodes must be positive, got {args.episodes}\n")
-    policy = _load_sb3_policy(args.run / "model.zip")
-    with open(args.run / "vecnormalize.pkl", "rb") as f:
-        norm = pickle.load(f)
-    mean, scale = norm.obs_rms.mean, 1.0 / np.sqrt(norm.obs_rms.var + norm.epsilon)
+    try:  # the policy with its normalization, acting with sampled actions as `cranebench eval POLICY+sampled`
+        actor = BatchActor(resolve(f"{args.run}+sampled"))
+    except PolicyError as exc:
+        parser.exit(2, f"error: {exc}\n")
     env = make_vec_env(dataclasses.replace(config, n_envs=1, vec_env="dummy"), args.lesson).unwrapped.envs[0]
     physics = env.unwrapped.physics
 
     count, length, ret = Counter(), defaultdict(int), defaultdict(float)
     joints = Counter()
-    torch.manual_seed(args.seed)
     for i in range(args.episodes):
-        obs, _ = env.reset(seed=args.seed * 1000 + i)
+        seed = args.seed * 1000 + i
+        obs, _ = env.reset(seed=seed)
+        actor.reset(0, seed)
         done, steps, total = False, 0, 0.0
         while not done:
-            o = np.clip((obs - mean) * scale, -norm.clip_obs, norm.clip_obs)
-            with torch.no_grad():
-                action = policy.get_distribution(torch.as_tensor(o[None], dtype=torch.float32)).sample().numpy()[0]
-            obs, reward, terminated, truncated, info = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(actor.act([0], obs[None])[0])
             done, steps, total = terminated or truncated, steps + 1, total + float(reward)
         end = info.get("termination") or "timeout"  # a training time limit truncates without one
         count[end] += 1
